@@ -1,0 +1,162 @@
+"""The ``gce`` command line: parse, hand over to the library, map errors to exit codes.
+
+Each verb lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
+a verb's module is imported only when that verb runs, so ``gce --help`` stays fast.
+
+Exit codes: 0 success; 2 a user error (bad recipe, bad input file, unknown name: the message
+says what, where and how to fix it, with no traceback unless ``--debug``); 1 an internal
+error (a bug: the traceback is printed); 130 interrupted.
+
+Tests and notebooks call :func:`main` in-process: ``gce.cli.main(["plugins"])``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import sys
+import traceback
+from collections.abc import Sequence
+
+from gce import __version__
+from gce.errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class Verb:
+    """A CLI verb: where its implementation lives and its one-line help."""
+
+    module: str
+    help: str
+    add: str = "add_arguments"
+    run: str = "run"
+
+
+VERBS: dict[str, Verb] = {
+    "config": Verb("gce.commands.config", "validate a recipe and print it fully resolved"),
+    "evaluate": Verb(
+        "gce.metrics.command", "score standard result pickles with the NOCS / HouseCat6D protocol"
+    ),
+    "plugins": Verb("gce.commands.plugins", "list registered encoders, fusions, priors, datasets"),
+}
+"""Top-level verbs."""
+
+SUBVERBS: dict[str, tuple[str, dict[str, Verb]]] = {
+    "data": (
+        "generate, check and inspect datasets",
+        {
+            "synth": Verb(
+                "gce.data.synthcat.command", "generate SynthCat in the HouseCat6D layout"
+            ),
+            "check": Verb(
+                "gce.data.commands", "validate a dataset layout", "add_check_arguments", "run_check"
+            ),
+            "show": Verb(
+                "gce.data.commands", "draw GT boxes on a frame", "add_show_arguments", "run_show"
+            ),
+            "stats": Verb(
+                "gce.data.commands",
+                "instances and frames per category and split",
+                "add_stats_arguments",
+                "run_stats",
+            ),
+        },
+    ),
+}
+"""Verbs with sub-verbs (``gce data synth ...``)."""
+
+
+def _overview() -> str:
+    lines = [
+        f"gce {__version__}: GCE-Pose category-level pose and size estimation",
+        "",
+        "usage: gce [--version] [--debug] <verb> [arguments]",
+        "",
+        "verbs:",
+    ]
+    for name, verb in sorted(VERBS.items()):
+        lines.append(f"  {name:<12} {verb.help}")
+    for name, (text, subverbs) in sorted(SUBVERBS.items()):
+        lines.append(f"  {name:<12} {text}: {', '.join(subverbs)}")
+    lines += ["", "`gce <verb> --help` describes a verb's arguments."]
+    return "\n".join(lines) + "\n"
+
+
+def _run_verb(prog: str, verb: Verb, argv: list[str]) -> int:
+    module = importlib.import_module(verb.module)
+    parser = argparse.ArgumentParser(prog=prog, description=verb.help)
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of user errors")
+    getattr(module, verb.add)(parser)
+    args = parser.parse_args(argv)
+    return int(getattr(module, verb.run)(args) or 0)
+
+
+def _dispatch(argv: list[str]) -> int:
+    if not argv or argv[0] in {"-h", "--help", "help"}:
+        sys.stdout.write(_overview())
+        return 0
+    if argv[0] == "--version":
+        sys.stdout.write(f"gce {__version__}\n")
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name in VERBS:
+        return _run_verb(f"gce {name}", VERBS[name], rest)
+    if name in SUBVERBS:
+        text, subverbs = SUBVERBS[name]
+        if not rest or rest[0] in {"-h", "--help"}:
+            listing = "\n".join(f"  {n:<8} {v.help}" for n, v in subverbs.items())
+            usage = f"usage: gce {name} <{'|'.join(subverbs)}> ..."
+            sys.stdout.write(f"{usage}\n\n{text}:\n{listing}\n")
+            return 0 if rest else 2
+        if rest[0] in subverbs:
+            return _run_verb(f"gce {name} {rest[0]}", subverbs[rest[0]], rest[1:])
+        raise UserError(_unknown(f"{name} {rest[0]}", [f"{name} {s}" for s in subverbs]))
+    raise UserError(_unknown(name, [*VERBS, *SUBVERBS]))
+
+
+def _unknown(name: str, choices: Sequence[str]) -> str:
+    from gce.registry import nearest
+
+    suggestion = nearest(name, choices)
+    hint = f" Did you mean 'gce {suggestion}'?" if suggestion else ""
+    return f"unknown verb 'gce {name}'.{hint} `gce --help` lists the verbs."
+
+
+def _print_error(message: str) -> None:
+    sys.stderr.write(f"error: {message}\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``gce`` command line and return its exit code (never raises).
+
+    Args:
+        argv: Arguments without the program name (default: ``sys.argv[1:]``).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args
+    if debug and args and args[0] == "--debug":
+        args = args[1:]
+    try:
+        return _dispatch(args)
+    except UserError as error:
+        if debug:
+            traceback.print_exc()
+        _print_error(str(error))
+        return 2
+    except SystemExit as exit_:  # argparse: --help (0) or a usage error (2)
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    except KeyboardInterrupt:
+        _print_error("interrupted.")
+        return 130
+    except Exception:
+        traceback.print_exc()
+        _print_error(
+            "internal error (a bug in gce or a plugin, not in your input). Please report it "
+            "with the traceback above."
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Built-in encoders (group ``gce.encoders``): image encoders and point encoders."""

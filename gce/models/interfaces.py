@@ -1,0 +1,195 @@
+"""The interfaces every pluggable component implements (groups of the plugin registry).
+
+A component is an ``nn.Module`` subclass with
+
+- a class attribute ``Config``: a dataclass whose fields are the component's recipe
+  parameters (a recipe node ``{name: <registered name>, **fields}`` is validated against it);
+- ``__init__(self, config: Config)``: builds the module from a validated config instance and
+  keeps it as ``self.config`` (so ``registry.build`` -> ``.config`` -> ``registry.build`` is a
+  round trip);
+- the attributes and ``forward`` contract of its group, stated below;
+- ``example_inputs(batch_size)``: tensors that satisfy the contract, used by
+  :mod:`gce.testing` for the plugin contract checks.
+
+The contracts (B = batch, N = observed points, K = keypoints, I = prior points):
+
+- :class:`ImageEncoder` (``gce.encoders``): ``forward(images (B, in_channels, H, W), token_type)``
+  -> feature map ``(B, out_dim, H // patch_size, W // patch_size)``.
+- :class:`PointEncoder` (``gce.encoders``): ``forward(xyz (B, N, 3), features (B, N, in_features)
+  or None)`` -> per-point features ``(B, N, out_dim)``.
+- :class:`Fusion` (``gce.fusions``, paper §3.4, eqs. 10-14): ``forward(keypoint_xyz (B, K, 3),
+  keypoint_features (B, K, C), global_xyz (B, I, 3) or None, global_features (B, I, Cg) or
+  None)`` -> enhanced keypoint features ``(B, K, C)``.
+- :class:`Prior` (``gce.priors``, paper §3.2-3.3 and Table 2): ``forward(observed_xyz (B, N, 3)
+  centred in metres, category (B,) int64)`` -> :class:`PriorOutput` with canonical points
+  ``(B, I, 3)`` and optional semantic features ``(B, I, Cs)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclasses.dataclass
+class EmptyConfig:
+    """Config of a component without parameters."""
+
+
+class Component(nn.Module, ABC):
+    """Base of every registered component: holds its validated config.
+
+    Args:
+        config: An instance of the subclass's ``Config`` dataclass.
+    """
+
+    Config: ClassVar[type] = EmptyConfig
+
+    def __init__(self, config: Any) -> None:
+        super().__init__()
+        if not isinstance(config, self.Config):
+            raise TypeError(
+                f"{type(self).__name__} expects a {self.Config.__name__} config, got "
+                f"{type(config).__name__}"
+            )
+        self.config = config
+
+    @abstractmethod
+    def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
+        """Positional ``forward`` arguments that satisfy this component's contract."""
+
+
+class ImageEncoder(Component):
+    """Frozen or trainable image feature extractor (e.g. DINOv2, paper §3.1).
+
+    Attributes:
+        out_dim: Channels of the returned feature map.
+        patch_size: Stride of the feature map relative to the input image.
+        in_channels: Channels of the input image (3 for ImageNet-normalised RGB).
+        input_key: Batch key holding the encoder's input (``"rgb"``; an oracle encoder may
+            read another image, e.g. ``"parts"``).
+        token_types: Token types ``forward`` accepts (e.g. ``prenorm``, ``key``, ``value``).
+        pretrained: Whether the weights come from a pretrained checkpoint; demo encoders
+            with random weights say ``False`` and runs report it.
+    """
+
+    out_dim: int
+    patch_size: int
+    in_channels: int = 3
+    input_key: str = "rgb"
+    token_types: tuple[str, ...] = ("default",)
+    pretrained: bool = False
+
+    @abstractmethod
+    def forward(self, images: Tensor, token_type: str | None = None) -> Tensor:
+        """Encode ``(B, in_channels, H, W)`` images to ``(B, out_dim, H/p, W/p)`` features."""
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
+        """A batch of random square images four patches wide."""
+        side = 4 * self.patch_size
+        return (torch.randn(batch_size, self.in_channels, side, side),)
+
+
+class PointEncoder(Component):
+    """Per-point feature extractor over a point cloud (e.g. PointNet++ MSG).
+
+    Attributes:
+        in_features: Channels of the optional per-point input features (0: xyz only).
+        out_dim: Channels of the returned per-point features.
+    """
+
+    in_features: int = 0
+    out_dim: int
+
+    @abstractmethod
+    def forward(self, xyz: Tensor, features: Tensor | None = None) -> Tensor:
+        """Map ``(B, N, 3)`` points and ``(B, N, in_features)`` features to ``(B, N, out_dim)``."""
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
+        """256 random points (and features when the encoder takes them)."""
+        xyz = torch.randn(batch_size, 256, 3) * 0.1
+        features = torch.randn(batch_size, 256, self.in_features) if self.in_features else None
+        return (xyz, features)
+
+
+class Fusion(Component):
+    """How keypoint features take in the global context (paper §3.4).
+
+    Attributes:
+        prototype_tokens: Image-encoder token type the semantic prototype must be built from
+            (``"key"``, ``"value"``, ...), or ``None`` for a fusion that uses no semantics.
+        feature_dim: C, the keypoint feature width (input and output).
+        global_feature_dim: Cg, the width of the global features it consumes (0: none).
+    """
+
+    prototype_tokens: str | None = None
+    feature_dim: int
+    global_feature_dim: int = 0
+
+    @abstractmethod
+    def forward(
+        self,
+        keypoint_xyz: Tensor,
+        keypoint_features: Tensor,
+        global_xyz: Tensor | None,
+        global_features: Tensor | None,
+    ) -> Tensor:
+        """Return enhanced keypoint features ``(B, K, C)``."""
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
+        """8 keypoints and 64 prior points with random features."""
+        keypoints, prior_points = 8, 64
+        global_features = (
+            torch.randn(batch_size, prior_points, self.global_feature_dim)
+            if self.global_feature_dim
+            else None
+        )
+        return (
+            torch.randn(batch_size, keypoints, 3) * 0.1,
+            torch.randn(batch_size, keypoints, self.feature_dim),
+            torch.randn(batch_size, prior_points, 3) * 0.1,
+            global_features,
+        )
+
+
+class PriorOutput(NamedTuple):
+    """What a prior hands the fusion: canonical global points and their semantic features."""
+
+    xyz: Tensor | None
+    semantic: Tensor | None
+
+
+class Prior(Component):
+    """The global context: canonical points + features (paper §3.2-3.3, Table 2).
+
+    Attributes:
+        points: ``"instance"`` (stage-2 reconstruction), ``"mean_shape"`` (prototype c^k) or
+            ``None`` (no prior).
+        geometry: Whether the fusion encodes the prior points' geometry with PointNet++.
+        semantic: Whether the prior carries semantic features c_sem.
+        semantic_dim: Cs, width of the semantic features (0 when ``semantic`` is off).
+    """
+
+    points: str | None = None
+    geometry: bool = False
+    semantic: bool = False
+    semantic_dim: int = 0
+
+    @abstractmethod
+    def forward(self, observed_xyz: Tensor, category: Tensor) -> PriorOutput:
+        """Return the prior for centred observed points ``(B, N, 3)`` of classes ``(B,)``."""
+
+    def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
+        """256 random centred points of class 0."""
+        return (torch.randn(batch_size, 256, 3) * 0.1, torch.zeros(batch_size, dtype=torch.long))
+
+
+GROUP_INTERFACES: dict[str, type[Component]] = {
+    "gce.fusions": Fusion,
+    "gce.priors": Prior,
+}
+"""Interface each model group's plugins must subclass (``gce.encoders`` admits either encoder)."""
