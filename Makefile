@@ -1,0 +1,33 @@
+# One-line entry points of the README: `make demo` (the main job) and `make test` (the suite).
+# Both create the virtual environment on first use. Variables:
+#   VENV         where the environment lives (default .venv)
+#   PYTHON       interpreter that creates it (default python3)
+#   TORCH        torch requirement installed first when the venv has none (default torch==2.13.0)
+#   TORCH_INDEX  wheel index for that install, e.g. PyTorch's CPU index (default: pip's own)
+VENV ?= .venv
+PYTHON ?= python3
+TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.gce-installed
+
+.PHONY: install demo test lint
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml plugins/gce-plugin-example/pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -c "import torch" 2>/dev/null || \
+		$(BIN)/python -m pip install $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) "$(TORCH)"
+	$(BIN)/python -m pip install -e ".[dev]" -e plugins/gce-plugin-example
+	touch $(STAMP)
+
+demo: install
+	$(BIN)/gce evaluate examples/results/housecat6d --protocol housecat6d --out runs/example-eval
+
+test: install
+	WANDB_MODE=disabled $(BIN)/python -m pytest tests plugins/gce-plugin-example/tests
+
+lint: install
+	$(BIN)/ruff check gce tests tools plugins
+	$(BIN)/ruff format --check gce tests tools plugins
