@@ -65,7 +65,7 @@ def test_second_fit_skips_and_force_reruns(setup) -> None:
 
 
 def test_downstream_change_keeps_upstream(setup) -> None:
-    recipe, _, log = setup
+    recipe, _, _ = setup
     first, _ = fit(recipe)
     second, _ = fit(recipe, "prototypes.seed=6")
     assert [r.skipped for r in second] == [True, False]
