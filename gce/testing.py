@@ -221,7 +221,9 @@ def check_component(
         with torch.no_grad():
             _check_shapes(instance, inputs, forward(inputs))
     reference = _outputs(instance, inputs)
+    weights = copy.deepcopy(instance.state_dict())
     _check_backward(instance, inputs)
+    instance.load_state_dict(weights)  # undo train-mode side effects (BatchNorm statistics)
     after_backward = _outputs(instance, inputs)
     _assert_same(reference, after_backward, f"{cls.__name__} forward is not deterministic", atol)
 
