@@ -1,5 +1,4 @@
-"""Global-context priors (paper §3.2-3.3, Table 2): which canonical points and features the
-fusion sees.
+"""Global-context priors (paper §3.2-3.3, Table 2): the canonical points and features fused.
 
 A prior is three switches:
 
