@@ -1,0 +1,88 @@
+"""Build the Lightning ``Trainer`` of a stage run from the recipe's ``trainer:`` section.
+
+Scaling out is configuration of Lightning's own strategies (``ddp``, ``ddp_spawn``, SLURM,
+torchrun) — the recipes in ``recipes/trainer/`` are presets of this section — never code of
+ours. Every run writes ``last.ckpt`` (plus periodic checkpoints when asked) and a CSV log into
+its run directory; wandb joins when the recipe's tracking says so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+
+from gce.recipe import LoadedRecipe
+from gce.tracking import make_loggers
+
+
+def build_trainer(
+    loaded: LoadedRecipe,
+    stage: str,
+    run_dir: Path,
+    run_name: str,
+    max_epochs: int,
+    callbacks: Sequence[Callback] = (),
+    checkpoint_every_n_epochs: int | None = None,
+    **overrides: Any,
+) -> pl.Trainer:
+    """Return a Trainer configured by the recipe for one stage run.
+
+    Args:
+        loaded: The validated recipe.
+        stage: Stage name (logger job type).
+        run_dir: Run directory; checkpoints go to ``run_dir/checkpoints``.
+        run_name: Logger run name.
+        max_epochs: The stage's epoch budget.
+        callbacks: Extra callbacks.
+        checkpoint_every_n_epochs: Also keep a checkpoint every n epochs (None: last only).
+        **overrides: Trainer arguments that win over the recipe (e.g. ``devices=1`` for a
+            single-device test run).
+    """
+    config = loaded.recipe.trainer
+    checkpoints = [
+        ModelCheckpoint(
+            dirpath=run_dir / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1
+        )
+    ]
+    if checkpoint_every_n_epochs:
+        checkpoints.append(
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints",
+                filename="epoch{epoch:04d}",
+                auto_insert_metric_name=False,
+                save_top_k=-1,
+                every_n_epochs=checkpoint_every_n_epochs,
+            )
+        )
+    all_callbacks: list[Callback] = [*checkpoints, *callbacks]
+    if config.enable_progress_bar:
+        from lightning.pytorch.callbacks import RichProgressBar
+
+        all_callbacks.append(RichProgressBar(leave=True))
+    arguments: dict[str, Any] = {
+        "accelerator": config.accelerator,
+        "devices": config.devices,
+        "strategy": config.strategy,
+        "num_nodes": config.num_nodes,
+        "precision": config.precision,
+        "sync_batchnorm": config.sync_batchnorm,
+        "deterministic": config.deterministic,
+        "log_every_n_steps": config.log_every_n_steps,
+        "num_sanity_val_steps": config.num_sanity_val_steps,
+        "enable_progress_bar": config.enable_progress_bar,
+        "max_epochs": max_epochs,
+        "default_root_dir": str(run_dir),
+        "logger": make_loggers(loaded, stage, run_dir, run_name),
+        "callbacks": all_callbacks,
+        "enable_model_summary": False,
+    }
+    if config.limit_train_batches is not None:
+        arguments["limit_train_batches"] = config.limit_train_batches
+    if config.limit_val_batches is not None:
+        arguments["limit_val_batches"] = config.limit_val_batches
+    arguments.update(overrides)
+    return pl.Trainer(**arguments)
