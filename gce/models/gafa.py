@@ -1,0 +1,197 @@
+"""Geometric-Aware Feature Aggregator, GAFA (paper §3.1; agpose-spec §1.7).
+
+Each block enriches keypoint features with (1) their k nearest observed points — neighbour
+features plus a relative positional encoding, weighted by ``softmax(cosine / τ)`` over the k
+neighbours with τ = 5 (a divisor, so the weights are nearly uniform) — and (2) the other
+keypoints: an absolute PE of each keypoint, the mean over all keypoints j of a PE of
+``kpt_i - kpt_j``, and the mean keypoint feature, fused by an MLP; then an output MLP. Every
+stage is residual with a ReLU. Two blocks, k = 16 then 32, width 256. The per-point features are
+the same raw features for both blocks.
+
+Gradient stop (agpose-spec §1.11): the keypoint positions enter GAFA detached (AG-Pose passes
+``kpt_3d.detach()``); :attr:`GeometricAwareFeatureAggregator.Config.detach_keypoints` keeps it.
+
+Exact reformulations (same function, different evaluation order; outputs agree to float
+rounding, tested against the literal evaluation):
+
+- ``mean_j fc_delta_l(kpt_i - kpt_j)``: the last layer is affine, so the mean is taken over the
+  second layer's ReLU output and the last layer runs once per keypoint instead of once per pair
+  (96x fewer FLOPs in that layer); the first layer is affine too, so
+  ``W(kpt_i - kpt_j) + b = (W kpt_i + b) - W kpt_j`` is formed from per-keypoint products.
+- ``fc_delta_1(concat(knn_feature, fc_delta(rel)))``: its first Linear is split into the
+  feature and PE halves; the feature half is applied to the N point features once and gathered,
+  instead of to the M·k gathered copies (gather and a per-point linear map commute), and the PE
+  half is composed with ``fc_delta``'s last Linear (two affine maps in a row), so one 256x256
+  product per neighbour is saved.
+
+At the paper configuration this is 2.56 instead of 5.83 GFLOPs per object for the two blocks
+(FlopCounterMode, batch 1).
+
+The kNN uses :func:`gce.geometry.pointops.knn` (ascending Euclidean distance, ties to the lower
+index, no gradient), as AG-Pose's ``argsort`` of the distance matrix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gce.geometry.pointops import group_points, knn
+
+__all__ = ["GAFABlock", "GeometricAwareFeatureAggregator"]
+
+
+def _pe_mlp(d_model: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
+    )
+
+
+class GAFABlock(nn.Module):
+    """One GAFA block (AG-Pose ``GAFA_block``).
+
+    Args:
+        k: Nearest observed points per keypoint.
+        d_model: Feature width.
+        tau: Divisor of the cosine similarity before the softmax over neighbours (5.0).
+    """
+
+    def __init__(self, k: int, d_model: int = 256, tau: float = 5.0) -> None:
+        super().__init__()
+        self.k = k
+        self.tau = tau
+        self.fc_in = nn.Sequential(
+            nn.Conv1d(d_model, d_model, 1),
+            nn.BatchNorm1d(d_model),
+            nn.ReLU(),
+            nn.Conv1d(d_model, d_model, 1),
+        )
+        self.fc_delta = _pe_mlp(d_model)
+        self.fc_delta_1 = nn.Sequential(
+            nn.Linear(2 * d_model, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
+        )
+        self.fc_delta_l = _pe_mlp(d_model)
+        self.fc_delta_abs = _pe_mlp(d_model)
+        self.fuse_mlp = nn.Sequential(
+            nn.Conv1d(3 * d_model, d_model, 1),
+            nn.BatchNorm1d(d_model),
+            nn.ReLU(),
+            nn.Conv1d(d_model, d_model, 1),
+            nn.BatchNorm1d(d_model),
+            nn.ReLU(),
+        )
+        self.out_mlp = nn.Sequential(
+            nn.Linear(d_model, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
+        )
+
+    def _neighbour_embedding(
+        self, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
+    ) -> Tensor:
+        """``fc_delta_1(concat(knn_feature, fc_delta(kpt - knn_xyz)))``: (B, M, k, d)."""
+        _, idx = knn(kpt_xyz, points, self.k)
+        knn_xyz = group_points(points, idx)  # (B, M, k, 3)
+        pos_hidden = self.fc_delta[:4](kpt_xyz.unsqueeze(2) - knn_xyz)  # (B, M, k, d)
+        first, pos_last = self.fc_delta_1[0], self.fc_delta[4]
+        d = point_features.shape[-1]
+        w_feat, w_pos = first.weight[:, :d], first.weight[:, d:]
+        # Two affine maps in a row, composed once: W_pos (W4 h + b4) = (W_pos W4) h + W_pos b4.
+        weight = w_pos @ pos_last.weight
+        bias = first.bias + w_pos @ pos_last.bias
+        feat = group_points(F.linear(point_features, w_feat), idx)
+        hidden = F.relu(feat + F.linear(pos_hidden, weight, bias))
+        return self.fc_delta_1[2](hidden)
+
+    def _pair_encoding(self, kpt_xyz: Tensor) -> Tensor:
+        """``mean_j fc_delta_l(kpt_i - kpt_j)``: (B, M, d), evaluated exactly but cheaply."""
+        lin0, lin2, lin4 = self.fc_delta_l[0], self.fc_delta_l[2], self.fc_delta_l[4]
+        proj = F.linear(kpt_xyz, lin0.weight)  # (B, M, 64)
+        pre = (proj + lin0.bias).unsqueeze(2) - proj.unsqueeze(1)  # (B, M, M, 64)
+        hidden = F.relu(lin2(F.relu(pre))).mean(dim=2)
+        return lin4(hidden)
+
+    def forward(
+        self, kpt_features: Tensor, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
+    ) -> Tensor:
+        """Aggregate local and keypoint-global context.
+
+        Args:
+            kpt_features: ``(B, M, d)``.
+            kpt_xyz: ``(B, M, 3)`` keypoint positions (already detached by the aggregator).
+            point_features: ``(B, N, d)`` per-point features.
+            points: ``(B, N, 3)`` observed points, same frame as ``kpt_xyz``.
+
+        Returns:
+            ``(B, M, d)`` updated keypoint features.
+        """
+        pre = kpt_features
+        query = self.fc_in(kpt_features.transpose(1, 2)).transpose(1, 2)  # (B, M, d)
+        neighbours = self._neighbour_embedding(kpt_xyz, point_features, points)
+        weights = F.cosine_similarity(query.unsqueeze(2), neighbours, dim=-1)
+        weights = F.softmax(weights / self.tau, dim=2)  # (B, M, k)
+        kpt_features = F.relu(torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2) + pre)
+
+        pre = kpt_features
+        pos = self.fc_delta_abs(kpt_xyz) + self._pair_encoding(kpt_xyz)
+        glob = kpt_features.mean(dim=1, keepdim=True).expand_as(kpt_features)
+        fused = self.fuse_mlp(torch.cat((kpt_features, glob, pos), dim=2).transpose(1, 2))
+        kpt_features = F.relu(fused.transpose(1, 2) + pre)
+        return F.relu(kpt_features + self.out_mlp(kpt_features))
+
+
+class GeometricAwareFeatureAggregator(nn.Module):
+    """GAFA: keypoint features enriched by kNN geometry and the other keypoints.
+
+    Args:
+        config: Width, neighbour counts per block and the neighbour-weight divisor.
+    """
+
+    @dataclasses.dataclass
+    class Config:
+        """GAFA hyper-parameters (defaults: AG-Pose).
+
+        Attributes:
+            dim: Feature width d (256).
+            neighbours: k of each block; its length is the number of blocks ((16, 32)).
+            tau: Divisor of the cosine similarity over the neighbours (5.0).
+            detach_keypoints: Stop the gradient into the keypoint positions (AG-Pose: yes).
+        """
+
+        dim: int = 256
+        neighbours: tuple[int, ...] = (16, 32)
+        tau: float = 5.0
+        detach_keypoints: bool = True
+
+    def __init__(self, config: Config | None = None) -> None:
+        super().__init__()
+        self.config = config = config or self.Config()
+        self.GAFA_blocks = nn.ModuleList(
+            GAFABlock(k, config.dim, config.tau) for k in config.neighbours
+        )
+
+    def forward(
+        self, kpt_features: Tensor, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
+    ) -> Tensor:
+        """Run the blocks in order.
+
+        Args:
+            kpt_features: ``(B, M, d)`` keypoint features (from the detector).
+            kpt_xyz: ``(B, M, 3)`` keypoints (detached here when ``detach_keypoints``).
+            point_features: ``(B, N, d)`` the per-point features the detector saw.
+            points: ``(B, N, 3)`` observed points, same frame as the keypoints.
+
+        Returns:
+            ``(B, M, d)`` aggregated keypoint features.
+        """
+        if points.shape[1] < max(self.config.neighbours):
+            raise ValueError(
+                f"GAFA needs at least {max(self.config.neighbours)} points for its kNN, got "
+                f"{points.shape[1]}"
+            )
+        if self.config.detach_keypoints:
+            kpt_xyz = kpt_xyz.detach()
+        for block in self.GAFA_blocks:
+            kpt_features = block(kpt_features, kpt_xyz, point_features, points)
+        return kpt_features
