@@ -1,0 +1,1 @@
+"""Geometry: rotations, cameras, 3D boxes and their IoU, point operations."""

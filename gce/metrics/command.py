@@ -1,0 +1,94 @@
+"""The ``gce evaluate`` verb: score standard result pickles with a protocol.
+
+``gce evaluate RESULTS --protocol nocs|housecat6d [--iou legacy|corrected] [--degrees 5,10]
+[--shifts 2,5] [--iou-thresholds 0.1,0.25,0.5,0.75] [--out DIR]``. RESULTS is a folder searched
+recursively for ``*.pkl`` (sorted by path) or one file. Prints a table per IoU variant; with
+``--out`` also writes ``metrics.md``, ``metrics.csv``, ``metrics.json`` and the
+``curve_{iou,rotation,translation}.png`` plots. When several IoU variants are reported (the
+``housecat6d`` default: legacy and corrected) the first uses those names and the others get a
+``-<variant>`` suffix (``metrics-corrected.json``, ``curve_iou-corrected.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+from rich.console import Console
+
+from gce.errors import UserError
+from gce.metrics.protocols import PROTOCOLS
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers such as 5,10, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``gce evaluate`` arguments to ``parser``."""
+    parser.add_argument("results", help="folder of per-image result pickles (recursive) or a .pkl")
+    parser.add_argument(
+        "--protocol", required=True, choices=sorted(PROTOCOLS), help="evaluation protocol"
+    )
+    parser.add_argument(
+        "--iou",
+        choices=("legacy", "corrected"),
+        default=None,
+        help="3D IoU variant (also used for the IoU-0.1 pose pre-filter); legacy is what "
+        "published numbers use. Default: legacy for nocs, both for housecat6d",
+    )
+    parser.add_argument("--degrees", type=_numbers, help="rotation thresholds, e.g. 5,10")
+    parser.add_argument("--shifts", type=_numbers, help="translation thresholds in cm, e.g. 2,5")
+    parser.add_argument(
+        "--iou-thresholds", type=_numbers, help="3D IoU thresholds, e.g. 0.1,0.25,0.5,0.75"
+    )
+    parser.add_argument("--out", help="folder for metrics.md / .csv / .json and the AP curve plots")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``gce evaluate``; returns the exit code (user mistakes raise ``UserError``)."""
+    from gce.metrics.evaluate import evaluate_path
+    from gce.metrics.results_io import EvaluationWarning
+    from gce.metrics.tables import rich_table, write_tables
+
+    console = Console()
+    if not console.is_terminal:  # logs and pipes: do not squash the table into 80 columns
+        console = Console(width=160)
+    errors = Console(stderr=True)
+    if args.iou_thresholds is not None and any(not 0 <= t <= 1 for t in args.iou_thresholds):
+        raise UserError(f"--iou-thresholds must lie in [0, 1], got {args.iou_thresholds}.")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", EvaluationWarning)
+        results = evaluate_path(
+            args.results,
+            args.protocol,
+            iou=args.iou,
+            degrees=args.degrees,
+            shifts_cm=args.shifts,
+            iou_thresholds=args.iou_thresholds,
+            curves=args.out is not None,
+        )
+    for warning in caught:
+        if issubclass(warning.category, EvaluationWarning):
+            errors.print(f"[yellow]warning:[/yellow] {warning.message}", highlight=False)
+        else:
+            warnings.warn_explicit(
+                warning.message, warning.category, warning.filename, warning.lineno
+            )
+    for index, result in enumerate(results):
+        console.print(rich_table(result))
+        if args.out is not None:
+            from gce.metrics.curves import plot_curves
+
+            suffix = "" if index == 0 else f"-{result.iou_variant}"
+            paths = write_tables(result, args.out, suffix) + plot_curves(result, args.out, suffix)
+            console.print("wrote " + ", ".join(str(p) for p in paths), highlight=False)
+    return 0

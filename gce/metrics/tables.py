@@ -1,0 +1,117 @@
+"""Metric tables: the rich terminal table and the Markdown / CSV / JSON files of ``gce evaluate``.
+
+Every table names the protocol, the IoU variant (also used for the IoU-0.1 pose pre-filter) and
+the symmetry table in its header, because the same predictions score very differently under
+the legacy and corrected IoU (``reference/datasets-and-eval.md`` §3.4).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+from rich.table import Table
+
+from gce.metrics.evaluate import EvaluationResult
+
+_PRETTY = {"deg": "°", "cm": " cm"}
+
+
+def header(result: EvaluationResult) -> str:
+    """One-line description: protocol, IoU variant, symmetry table, image count."""
+    kind = (
+        "axis-0 NOCS quirk, as published"
+        if result.iou_variant == "legacy"
+        else "true extents, CATRE"
+    )
+    return (
+        f"protocol {result.protocol.name} | IoU {result.iou_variant} ({kind}"
+        f"; also the IoU-0.1 pose pre-filter) | symmetric: {result.protocol.symmetry_description()}"
+        f" | {result.num_images} images"
+    )
+
+
+def _fmt(value: float, digits: int = 1) -> str:
+    return "nan" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def _rows(result: EvaluationResult) -> tuple[list[str], list[list[float]], list[str]]:
+    names = result.metric_names(headline=True)
+    metrics = result.metrics(headline=True)
+    labels = [*result.classes, "mean"]
+    values = [[metrics[n]["per_class"][c] for n in names] for c in result.classes] + [
+        [metrics[n]["mean"] for n in names]
+    ]
+    return names, values, labels
+
+
+def rich_table(result: EvaluationResult) -> Table:
+    """The terminal table: one row per class plus the mean, AP in percent."""
+    names, values, labels = _rows(result)
+    table = Table(title=header(result), title_justify="left")
+    table.add_column("class", style="bold")
+    for name in names:
+        table.add_column(name, justify="right")
+    for label, row in zip(labels, values, strict=True):
+        style = "bold" if label == "mean" else None
+        table.add_row(label, *[_fmt(v) for v in row], style=style, end_section=label == labels[-2])
+    return table
+
+
+def to_markdown(result: EvaluationResult) -> str:
+    """The table as Markdown, with the header line above it."""
+    names, values, labels = _rows(result)
+    lines = [f"**{header(result)}**", "", "| class | " + " | ".join(names) + " |"]
+    lines.append("|---|" + "---:|" * len(names))
+    for label, row in zip(labels, values, strict=True):
+        cells = " | ".join(_fmt(v) for v in row)
+        lines.append(f"| {'**mean**' if label == 'mean' else label} | {cells} |")
+    if result.ties is not None:
+        lines += ["", f"> Tie warning: {result.ties.message()}"]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(result: EvaluationResult) -> str:
+    """The table as CSV (percent, 4 decimals), with protocol and IoU variant columns."""
+    names, values, labels = _rows(result)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["protocol", "iou", "class", *names])
+    for label, row in zip(labels, values, strict=True):
+        writer.writerow(
+            [result.protocol.name, result.iou_variant, label, *[_fmt(v, 4) for v in row]]
+        )
+    return buffer.getvalue()
+
+
+def to_json(result: EvaluationResult) -> str:
+    """``metrics.json``: thresholds, unrounded AP arrays, metrics in percent; NaN as null."""
+    return json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n"
+
+
+def write_tables(result: EvaluationResult, out_dir: str | Path, suffix: str = "") -> list[Path]:
+    """Write ``metrics{suffix}.md``, ``.csv`` and ``.json`` into ``out_dir``.
+
+    Args:
+        result: The evaluation.
+        out_dir: Output folder (created).
+        suffix: Appended to the file stem (e.g. ``-corrected``).
+
+    Returns:
+        The written paths.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for extension, text in (
+        ("md", to_markdown(result)),
+        ("csv", to_csv(result)),
+        ("json", to_json(result)),
+    ):
+        path = out_dir / f"metrics{suffix}.{extension}"
+        path.write_text(text, encoding="utf-8")
+        paths.append(path)
+    return paths
