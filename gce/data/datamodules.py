@@ -1,0 +1,417 @@
+"""LightningDataModules: :class:`PoseDataModule` (pose stage) and :class:`ShapeDataModule`.
+
+Registered in ``gce.datasets`` by dataset name (one door, see pyproject):
+``housecat6d`` → :class:`HouseCat6DDataModule`, ``nocs`` → :class:`NOCSDataModule`,
+``synthcat`` → :class:`SynthCatDataModule` (HouseCat6D layout with ``parts`` maps). Each is a
+:class:`PoseDataModule`; :meth:`PoseDataModule.shape_datamodule` builds the matching
+:class:`ShapeDataModule` for shape stage 1 (complete CAD clouds of the training instances,
+resampled per epoch) or stage 2 (partial observed clouds from the pose sample builder, with
+the instance ids of the stage-1 code table), so one recipe ``data`` node serves every stage.
+
+Splits (datasets-and-eval.md §1.1, §2.1): HouseCat6D ``scene*`` / ``val_scene*`` /
+``test_scene*``; NOCS ``train`` and ``test`` (REAL275 = real/test, CAMERA25 = camera/val).
+Validation uses the ``val`` split when the dataset has one and never the test split, so test
+instances never reach training, validation or model selection; the shape stages only see the
+instances named in the training scenes (:meth:`DatasetReader.training_instances`).
+
+Augmentation runs in :meth:`on_after_batch_transfer` (see :mod:`gce.data.augment`): the
+train and val configs are separate, test is never augmented.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any, ClassVar, Literal
+
+import lightning.pytorch as pl
+from torch.utils.data import DataLoader, Dataset
+
+from gce.data.augment import AugmentConfig, BatchAugmenter
+from gce.data.datasets import (
+    EpochSampler,
+    MixedPoseDataset,
+    PoseDataset,
+    ShapeCloudDataset,
+    collate,
+)
+from gce.data.reader import DatasetReader
+from gce.data.sample import SampleConfig
+from gce.errors import DataError
+
+__all__ = [
+    "DataConfig",
+    "HouseCat6DDataModule",
+    "NOCSDataModule",
+    "PoseDataModule",
+    "ShapeDataModule",
+    "SynthCatDataModule",
+    "make_reader",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class DataConfig:
+    """Dataset, loader, sample and augmentation options of a pose DataModule.
+
+    Attributes:
+        root: Dataset root folder.
+        format: Layout: ``housecat6d`` (also SynthCat) or ``nocs``.
+        batch_size: Training batch size (paper: 36).
+        eval_batch_size: Validation / test batch size.
+        num_workers: DataLoader worker processes.
+        seed: Base seed of every per-sample draw (with epoch and index).
+        skip_bad: Skip unreadable samples and count them instead of stopping.
+        num_points: Observed points per sample (paper: 1024).
+        image_size: Crop side after resizing (paper: 224).
+        model_points: Points of the model cloud per sample (0: none).
+        fill_depth: IP-Basic hole filling of the depth, as AG-Pose.
+        point_jitter: AG-Pose's ±5 mm training point noise.
+        extra_channels: Extra per-frame maps to crop when present (``parts`` for SynthCat).
+        min_test_pixels: Evaluation keeps instances with more valid pixels than this.
+        val_split: Split used for validation (``None``: no validation loop). Never ``test``.
+        test_split: Split used by ``gce test``.
+        augment_train: Augmentation of training batches.
+        augment_val: Augmentation of validation batches (off by default).
+        source: NOCS only: ``real`` (REAL275), ``camera`` (CAMERA25) or ``camera+real``
+            (train on both with a fixed per-batch mix, test on REAL275, as AG-Pose).
+        mix: ``camera+real`` only: CAMERA and REAL samples per training batch (AG-Pose:
+            30 + 10; ``batch_size`` must be their sum).
+        batches_per_epoch: ``camera+real`` only: training batches per epoch (AG-Pose: 4000).
+        test_masks: NOCS only: ``segmentation`` (the shipped Mask R-CNN results, as AG-Pose)
+            or ``gt`` (GT masks and labels).
+        mug_frame: NOCS only: frame of mug models and poses, ``spd`` (origin on the symmetry
+            axis, SPD's ``mug_meta`` re-labelling; what the model pickles hold) or ``nocs``.
+        mug_test_labels: NOCS only: frame the test ``_label.pkl`` mug poses are in (``nocs``
+            for DPDN / AG-Pose preprocessing, ``spd`` for SPD's).
+    """
+
+    root: str = "data/housecat6d"
+    format: Literal["housecat6d", "nocs"] = "housecat6d"
+    batch_size: int = 36
+    eval_batch_size: int = 36
+    num_workers: int = 4
+    seed: int = 0
+    skip_bad: bool = False
+    num_points: int = 1024
+    image_size: int = 224
+    model_points: int = 1024
+    fill_depth: bool = True
+    point_jitter: bool = True
+    extra_channels: tuple[str, ...] = ("parts",)
+    min_test_pixels: int = 16
+    val_split: str | None = "val"
+    test_split: str = "test"
+    augment_train: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+    augment_val: AugmentConfig = dataclasses.field(default_factory=AugmentConfig.off)
+    source: Literal["real", "camera", "camera+real"] = "real"
+    mix: tuple[int, ...] = (30, 10)
+    batches_per_epoch: int = 4000
+    test_masks: Literal["segmentation", "gt"] = "segmentation"
+    mug_frame: Literal["spd", "nocs"] = "spd"
+    mug_test_labels: Literal["nocs", "spd"] = "nocs"
+
+    def sample_config(self) -> SampleConfig:
+        """The :class:`SampleConfig` these options give."""
+        return SampleConfig(
+            num_points=self.num_points,
+            image_size=self.image_size,
+            model_points=self.model_points,
+            fill_depth=self.fill_depth,
+            point_jitter=self.point_jitter,
+            extra_channels=tuple(self.extra_channels),
+        )
+
+
+def make_reader(config: DataConfig) -> DatasetReader:
+    """The reader of ``config.format`` at ``config.root``."""
+    if config.format == "housecat6d":
+        from gce.data.housecat6d import HouseCat6D
+
+        return HouseCat6D(config.root, extra_channels=tuple(config.extra_channels))
+    if config.format == "nocs":
+        from gce.data.nocs import NOCS
+
+        return NOCS(
+            config.root,
+            source="real" if config.source == "camera+real" else config.source,
+            test_masks=config.test_masks,
+            mug_frame=config.mug_frame,
+            mug_test_labels=config.mug_test_labels,
+        )
+    raise DataError(f"unknown dataset format {config.format!r}; use 'housecat6d' or 'nocs'.")
+
+
+class _BaseDataModule(pl.LightningDataModule):
+    """Shared loader construction, skip counting and augmentation dispatch."""
+
+    Config: ClassVar[type] = DataConfig
+
+    def __init__(self, config: Any) -> None:
+        super().__init__()
+        if not isinstance(config, self.Config):
+            raise TypeError(f"{type(self).__name__} expects a {self.Config.__name__} config")
+        self.config = config
+        self.reader = make_reader(config)
+        self.skipped: list[str] = []
+        self._augmenters = {
+            "train": BatchAugmenter(config.augment_train, config.seed),
+            "val": BatchAugmenter(config.augment_val, config.seed),
+            "test": BatchAugmenter(AugmentConfig.off(), config.seed),
+        }
+
+    def _loader(self, dataset: Dataset, train: bool) -> DataLoader:
+        cfg = self.config
+        shuffle = train and not isinstance(dataset, MixedPoseDataset)  # keep the batch mix
+        return DataLoader(
+            dataset,
+            batch_size=cfg.batch_size if train else cfg.eval_batch_size,
+            sampler=EpochSampler(len(dataset), shuffle=shuffle, seed=cfg.seed),
+            num_workers=cfg.num_workers,
+            collate_fn=collate,
+            drop_last=train,
+            persistent_workers=cfg.num_workers > 0,
+            pin_memory=False,
+        )
+
+    def _stage_name(self) -> str:
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return "test"
+        if trainer.training:
+            return "train"
+        if trainer.validating or trainer.sanity_checking:
+            return "val"
+        return "test"
+
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """Count skipped samples, then augment on the batch's device for the current split."""
+        if isinstance(batch, dict):
+            self.skipped.extend(batch.get("skipped", []))
+            if "points" in batch and "rgb" in batch:
+                batch = self._augmenters[self._stage_name()](batch)
+        return batch
+
+    def skip_summary(self) -> str:
+        """One line per skipped sample, plus a count (empty string when none)."""
+        if not self.skipped:
+            return ""
+        lines = [f"{len(self.skipped)} sample(s) skipped (data.skip_bad: true):", *self.skipped]
+        return "\n".join(lines)
+
+    def teardown(self, stage: str) -> None:
+        """Report skipped samples once a stage ends."""
+        summary = self.skip_summary()
+        if summary:
+            log.warning(summary)
+
+
+class PoseDataModule(_BaseDataModule):
+    """Pose-stage RGB-D samples as AG-Pose builds them, with on-device augmentation."""
+
+    Config: ClassVar[type] = DataConfig
+
+    def __init__(self, config: DataConfig) -> None:
+        super().__init__(config)
+        self.datasets: dict[str, Dataset] = {}
+
+    @property
+    def instances(self) -> list[tuple[str, int]]:
+        """The training instance table ``(model_id, category)``; ``instance_id`` indexes it."""
+        return self.reader.training_instances()
+
+    def _train_dataset(self) -> Dataset:
+        cfg = self.config
+        if not (cfg.format == "nocs" and cfg.source == "camera+real"):
+            return self._dataset("train", train=True)
+        if sum(cfg.mix) != cfg.batch_size or len(cfg.mix) != 2:
+            raise DataError(
+                f"data.mix {list(cfg.mix)} must be two numbers (CAMERA, REAL) that sum to "
+                f"data.batch_size ({cfg.batch_size})."
+            )
+        camera = make_reader(dataclasses.replace(cfg, source="camera"))
+        parts = [self._dataset("train", True, reader=camera), self._dataset("train", True)]
+        return MixedPoseDataset(parts, tuple(cfg.mix), cfg.batches_per_epoch, cfg.seed)
+
+    def _dataset(self, split: str, train: bool, reader: DatasetReader | None = None) -> PoseDataset:
+        cfg = self.config
+        return PoseDataset(
+            reader or self.reader,
+            split,
+            cfg.sample_config(),
+            train=train,
+            seed=cfg.seed,
+            skip_bad=cfg.skip_bad,
+            instance_table=[m for m, _ in self.instances],
+            min_pixels=cfg.min_test_pixels,
+        )
+
+    def setup(self, stage: str | None = None) -> None:
+        """Build the datasets ``stage`` needs (``fit``, ``validate``, ``test``, ``predict``)."""
+        cfg = self.config
+        if cfg.val_split == cfg.test_split:
+            raise DataError(
+                f"data.val_split is {cfg.val_split!r}, the test split: model selection on test "
+                "data leaks it. Use the dataset's val split or null."
+            )
+        if stage in (None, "fit") and "train" not in self.datasets:
+            self.datasets["train"] = self._train_dataset()
+        wants_val = stage in (None, "fit", "validate") and "val" not in self.datasets
+        if wants_val and cfg.val_split and self._has_split(cfg.val_split):
+            self.datasets["val"] = self._dataset(cfg.val_split, train=False)
+        if stage in (None, "test", "predict") and "test" not in self.datasets:
+            self.datasets["test"] = self._dataset(cfg.test_split, train=False)
+        for dataset in self.datasets.values():
+            found = getattr(dataset, "index_skipped", [])
+            self.skipped.extend(d for d in found if d not in self.skipped)
+
+    def _has_split(self, split: str) -> bool:
+        return split in self.reader.splits and self.reader.frames_exist(split)
+
+    def train_dataloader(self) -> DataLoader:
+        """Shuffled per epoch, one random instance per image."""
+        return self._loader(self.datasets["train"], train=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        """Every instance of the val split (empty when the dataset has none)."""
+        if "val" not in self.datasets:
+            return []
+        return self._loader(self.datasets["val"], train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        """Every instance of the test split with more than ``min_test_pixels`` pixels."""
+        return self._loader(self.datasets["test"], train=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        """Same as :meth:`test_dataloader`."""
+        return self.test_dataloader()
+
+    def shape_datamodule(self, stage: int, **options: Any) -> ShapeDataModule:
+        """The shape-stage DataModule on the same dataset (options: :class:`ShapeConfig`)."""
+        fields = {
+            f.name: getattr(self.config, f.name)
+            for f in dataclasses.fields(DataConfig)
+            if f.name not in ("augment_train", "augment_val")
+        }
+        fields.update(options)
+        return ShapeDataModule(ShapeConfig(**fields, stage=stage))
+
+
+def _stage2_augment() -> AugmentConfig:
+    """The paper's stage-2 augmentation: rotations up to 20° on all axes with p 0.5 (§A.2)."""
+    return AugmentConfig(photometric=False, geometric_p=0.5, scale_range=(1.0, 1.0), shift=0.0)
+
+
+@dataclasses.dataclass
+class ShapeConfig(DataConfig):
+    """Options of the shape stages on top of :class:`DataConfig`.
+
+    Attributes:
+        stage: 1 (complete CAD clouds) or 2 (partial observed clouds).
+        cloud_points: Points per complete cloud (stage 1; paper: 1024).
+        dense_points: Area-weighted samples FPS draws from (ssr-spec §5.1: ~10k).
+        cloud_frame: ``nocs`` (divided by the box diagonal) or ``metric``.
+        shape_batch_size: Stage-1 batch size (ssr-spec: min(128, #instances)).
+        augment_train: Stage-2 augmentation (default: rotations ≤ 20° with p 0.5).
+    """
+
+    stage: int = 1
+    cloud_points: int = 1024
+    dense_points: int = 10000
+    cloud_frame: Literal["nocs", "metric"] = "nocs"
+    shape_batch_size: int = 128
+    augment_train: AugmentConfig = dataclasses.field(default_factory=_stage2_augment)
+
+
+class ShapeDataModule(_BaseDataModule):
+    """Shape stages: complete training clouds (stage 1) or partial observed clouds (stage 2)."""
+
+    Config: ClassVar[type] = ShapeConfig
+
+    def __init__(self, config: ShapeConfig) -> None:
+        super().__init__(config)
+        if config.stage not in (1, 2):
+            raise DataError(f"shape stage must be 1 or 2, got {config.stage}.")
+        self.dataset: Dataset | None = None
+
+    @property
+    def instances(self) -> list[tuple[str, int]]:
+        """The training instance table; stage-1 codes and stage-2 targets are indexed by it."""
+        return self.reader.training_instances()
+
+    def setup(self, stage: str | None = None) -> None:
+        """Build the training dataset of the configured shape stage."""
+        if self.dataset is not None:
+            return
+        cfg = self.config
+        if cfg.stage == 1:
+            self.dataset = ShapeCloudDataset(
+                self.reader,
+                self.instances,
+                points=cfg.cloud_points,
+                dense=cfg.dense_points,
+                frame=cfg.cloud_frame,
+                seed=cfg.seed,
+                skip_bad=cfg.skip_bad,
+            )
+        else:
+            self.dataset = PoseDataset(
+                self.reader,
+                "train",
+                cfg.sample_config(),
+                train=True,
+                seed=cfg.seed,
+                skip_bad=cfg.skip_bad,
+                instance_table=[m for m, _ in self.instances],
+            )
+
+    def train_dataloader(self) -> DataLoader:
+        """Stage 1: one cloud per instance per epoch; stage 2: one instance per image."""
+        assert self.dataset is not None, "call setup() first"
+        if self.config.stage == 1:
+            cfg = self.config
+            return DataLoader(
+                self.dataset,
+                batch_size=min(cfg.shape_batch_size, len(self.dataset)),
+                sampler=EpochSampler(len(self.dataset), shuffle=True, seed=cfg.seed),
+                num_workers=cfg.num_workers,
+                collate_fn=collate,
+                persistent_workers=cfg.num_workers > 0,
+            )
+        return self._loader(self.dataset, train=True)
+
+
+class HouseCat6DDataModule(PoseDataModule):
+    """HouseCat6D (10 classes, 852×1096 RGB-D), pose samples as AG-Pose builds them."""
+
+    @dataclasses.dataclass
+    class Config(DataConfig):
+        """HouseCat6D options (``format`` fixed to ``housecat6d``)."""
+
+        root: str = "data/housecat6d"
+        format: Literal["housecat6d", "nocs"] = "housecat6d"
+
+
+class SynthCatDataModule(PoseDataModule):
+    """SynthCat, the embedded procedural dataset in the HouseCat6D layout (with part maps)."""
+
+    @dataclasses.dataclass
+    class Config(DataConfig):
+        """SynthCat options (HouseCat6D layout, ``parts`` maps read)."""
+
+        root: str = "data/synthcat"
+        format: Literal["housecat6d", "nocs"] = "housecat6d"
+
+
+class NOCSDataModule(PoseDataModule):
+    """NOCS REAL275 / CAMERA25 in the DPDN/SPD-preprocessed layout (6 classes)."""
+
+    @dataclasses.dataclass
+    class Config(DataConfig):
+        """NOCS options (``format`` fixed to ``nocs``; no val split)."""
+
+        root: str = "data/nocs"
+        format: Literal["housecat6d", "nocs"] = "nocs"
+        val_split: str | None = None
