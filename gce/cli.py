@@ -38,6 +38,7 @@ VERBS: dict[str, Verb] = {
     "evaluate": Verb(
         "gce.metrics.command", "score standard result pickles with the NOCS / HouseCat6D protocol"
     ),
+    "fit": Verb("gce.commands.fit", "run a recipe's stages, reusing finished artifacts"),
     "plugins": Verb("gce.commands.plugins", "list registered encoders, fusions, priors, datasets"),
 }
 """Top-level verbs."""

@@ -27,7 +27,9 @@ from gce.errors import RecipeError, UserError
 from gce.recipe import LoadedRecipe
 from gce.recipe_schema import STAGE_NAMES
 
-STAGES: dict[str, str] = {}
+STAGES: dict[str, str] = {
+    "pose": "gce.stages.pose:PoseStage",
+}
 """Stage name -> ``module:Class`` of its :class:`Stage` (imported lazily)."""
 
 

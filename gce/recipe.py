@@ -245,7 +245,55 @@ def validate(
     recipe = validate_dataclass(
         Recipe, data, context=ValidationContext(origins, on_component=on_component), source=source
     )
+    problems = check_pose_components(recipe, registry)
+    if problems:
+        count = len(problems)
+        lines = "\n".join(f"  - {line}" for line in problems)
+        raise RecipeError(
+            f"invalid config in {source} ({count} problem{'s' if count != 1 else ''}):\n{lines}"
+        )
     return recipe, registry
+
+
+def check_pose_components(recipe: Recipe, registry: Registry) -> list[str]:
+    """Return the invalid prior / fusion combinations of the pose section (paper Table 2)."""
+    pose = recipe.pose
+    if pose is None:
+        return []
+    prior = registry.get("gce.priors", pose.prior.name)
+    fusion = registry.get("gce.fusions", pose.fusion.name)
+    names = f"prior '{pose.prior.name}' with fusion '{pose.fusion.name}'"
+    problems = []
+    if prior.points is not None and not fusion.consumes_prior:
+        problems.append(
+            f"pose: {names}: this fusion ignores the prior; use prior 'none' "
+            "(the AG-Pose baseline) or a fusion such as 'gce_key'."
+        )
+    if prior.points is None and fusion.consumes_prior:
+        problems.append(
+            f"pose: {names}: this fusion needs a prior's global points; pick a "
+            "prior (e.g. 'instance_semantic') or fusion 'none'."
+        )
+    if prior.semantic and fusion.prototype_tokens is None:
+        problems.append(
+            f"pose: {names}: the prior carries semantic features but the fusion "
+            "declares no prototype token type to build them from."
+        )
+    config = pose.fusion.config
+    use_geometry = getattr(config, "use_geometry", None)
+    if use_geometry is not None and use_geometry != prior.geometry:
+        problems.append(
+            f"pose.fusion.use_geometry: {use_geometry} contradicts prior "
+            f"'{pose.prior.name}' (geometry={prior.geometry}); leave it unset."
+        )
+    semantic_dim = getattr(config, "semantic_dim", None)
+    expected = getattr(pose.prior.config, "semantic_dim", 0) if prior.semantic else 0
+    if semantic_dim is not None and semantic_dim != expected:
+        problems.append(
+            f"pose.fusion.semantic_dim: {semantic_dim} contradicts prior "
+            f"'{pose.prior.name}' ({expected}); leave it unset."
+        )
+    return problems
 
 
 def _check_plugin_distributions(names: Iterable[str], origins: Mapping[str, str]) -> None:

@@ -15,6 +15,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal
 
+from gce.models.gce_pose import NetworkConfig
+from gce.models.losses import PoseLoss
 from gce.schema import component_field
 
 STAGE_NAMES = ("shape_stage1", "prototypes", "shape_stage2", "pose")
@@ -109,32 +111,56 @@ class EvaluationConfig:
 
 
 @dataclasses.dataclass
+class OptimizerConfig:
+    """Adam + CyclicLR ``triangular2`` of the pose stage (paper §4.1; agpose-spec §4).
+
+    Attributes:
+        base_lr: Lowest learning rate of the cycle (2e-5).
+        max_lr: Highest learning rate of the cycle (5e-4).
+        cycles: Full cycles over the run; the half-cycle is total steps / (2 * cycles)
+            (AG-Pose: 3 cycles, 14,250-iteration half-cycles at 150 HouseCat6D epochs).
+        weight_decay: Adam weight decay (0).
+    """
+
+    base_lr: float = 2e-5
+    max_lr: float = 5e-4
+    cycles: int = 3
+    weight_decay: float = 0.0
+
+
+@dataclasses.dataclass
 class PoseConfig:
     """The pose stage (paper §3.3-3.5): the network's components and its training budget.
 
     Attributes:
         seed: The stage's own seed.
         image_encoder: Image encoder node (``gce.encoders``), e.g. ``dinov2_vits14``.
+        observation_tokens: Token type of the observation's image features (paper appendix:
+            ``value``; AG-Pose: ``prenorm``).
         point_encoder: Point encoder node (``gce.encoders``), e.g. ``pointnet2_msg``.
         prior: Global-context prior node (``gce.priors``), a Table 2 row.
         fusion: Fusion node (``gce.fusions``): ``gce_key``, ``gce_value`` or ``none``.
-        num_points: Observed points per object (paper: 1024).
-        num_keypoints: Learnable keypoint queries (paper: 96).
-        feature_dim: Keypoint feature width C (paper: 256).
-        batch_size: Objects per batch (HouseCat6D: 36).
-        epochs: Training epochs (HouseCat6D: 150).
+        network: Widths and counts of the keypoint core (M = 96, C = 256, ...).
+        loss: Loss variant, weights and thresholds (paper: λ = 2, 2, 15, 0.3, 0.3).
+        optimizer: Learning-rate schedule.
+        epochs: Training epochs (HouseCat6D: 150; REAL275: 30).
+        steps_per_epoch: Optimiser steps per epoch (REAL275: 4,000); None = one pass over the
+            training images, one random instance each (HouseCat6D).
+        checkpoint_every_n_epochs: Keep a checkpoint every n epochs besides ``last.ckpt``.
     """
 
     seed: int = 0
     image_encoder: Any = component_field("gce.encoders", {"name": "dinov2_vits14"})
+    observation_tokens: str | None = "value"
     point_encoder: Any = component_field("gce.encoders", {"name": "pointnet2_msg"})
     prior: Any = component_field("gce.priors", {"name": "instance_semantic"})
     fusion: Any = component_field("gce.fusions", {"name": "gce_key"})
-    num_points: int = 1024
-    num_keypoints: int = 96
-    feature_dim: int = 256
-    batch_size: int = 36
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    loss: PoseLoss.Config = dataclasses.field(default_factory=PoseLoss.Config)
+    optimizer: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
     epochs: int = 150
+    steps_per_epoch: int | None = None
+    checkpoint_every_n_epochs: int | None = 10
 
 
 @dataclasses.dataclass

@@ -32,3 +32,26 @@ def fake_registry(monkeypatch: pytest.MonkeyPatch):
     fake = registry.Registry(entries=FAKE_ENTRIES, autoload=True)
     monkeypatch.setattr(recipe, "get_registry", lambda enabled=(): fake)
     return fake
+
+
+@pytest.fixture(scope="session")
+def synthcat_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny SynthCat dataset (3 categories, 160x120 frames), generated once per session."""
+    from gce.data.synthcat import generate
+
+    root = tmp_path_factory.mktemp("synthcat")
+    generate(
+        root,
+        scenes=2,
+        frames_per_scene=3,
+        instances_per_category=2,
+        heldout_per_category=1,
+        seed=0,
+        size=(160, 120),
+        workers=0,
+        categories=["box", "bottle", "cup"],
+        val_scenes=1,
+        test_scenes=1,
+        objects_per_scene=(3, 4),
+    )
+    return root

@@ -92,10 +92,10 @@ def test_unknown_key_names_path_file_and_suggestion(
 def test_wrong_type_names_path(base: Path, fake_registry) -> None:
     with pytest.raises(
         RecipeError,
-        match=r"pose\.batch_size \(from command line\): expected "
+        match=r"pose\.epochs \(from command line\): expected "
         r"integer, got 'many'",
     ):
-        load_recipe(base, ["pose.batch_size=many"])
+        load_recipe(base, ["pose.epochs=many"])
 
 
 def test_unknown_plugin_suggests_nearest(base: Path, fake_registry) -> None:

@@ -51,8 +51,10 @@ class GCEFusionConfig:
     Attributes:
         feature_dim: Keypoint feature width C (paper: 256).
         semantic_dim: Width Cs of the prior's semantic features (DINOv2 ViT-S/14: 384; 0 when
-            the prior carries none).
-        use_geometry: Encode the prior points with ``geometry_encoder`` (Table 2 switch).
+            the prior carries none). None: follow the prior (the pose stage fills it in;
+            384 when the fusion is built on its own).
+        use_geometry: Encode the prior points with ``geometry_encoder`` (the prior's Table 2
+            geometry switch). None: follow the prior (True when built on its own).
         geometry_dim: Channels of F_global taken by geometry when semantics are present too.
         geometry_encoder: Point-encoder node (``gce.encoders``) for P_global's geometry.
         positional_dim: Width of each positional encoding.
@@ -61,8 +63,8 @@ class GCEFusionConfig:
     """
 
     feature_dim: int = 256
-    semantic_dim: int = 384
-    use_geometry: bool = True
+    semantic_dim: int | None = None
+    use_geometry: bool | None = None
     geometry_dim: int = 128
     geometry_encoder: dict[str, Any] = dataclasses.field(
         default_factory=lambda: {"name": "pointnet2_msg"}
@@ -73,9 +75,9 @@ class GCEFusionConfig:
 
     def __post_init__(self) -> None:
         self.geometry_encoder = _as_yaml_data(self.geometry_encoder)
-        if not self.use_geometry and self.semantic_dim == 0:
+        if self.use_geometry is False and self.semantic_dim == 0:
             raise ValueError("a GCE fusion needs geometry, semantics or both")
-        if self.use_geometry and self.semantic_dim and not 0 < self.geometry_dim < self.feature_dim:
+        if self.geometry_on and self.semantics and not 0 < self.geometry_dim < self.feature_dim:
             raise ValueError(
                 f"geometry_dim must lie in (0, feature_dim={self.feature_dim}), got "
                 f"{self.geometry_dim}"
@@ -84,6 +86,16 @@ class GCEFusionConfig:
             raise ValueError(
                 f"feature_dim {self.feature_dim} is not divisible by num_heads {self.num_heads}"
             )
+
+    @property
+    def geometry_on(self) -> bool:
+        """Whether the geometry branch is built (None counts as on)."""
+        return self.use_geometry is not False
+
+    @property
+    def semantics(self) -> int:
+        """The semantic width in effect (None counts as 384, DINOv2 ViT-S/14)."""
+        return 384 if self.semantic_dim is None else self.semantic_dim
 
 
 class GCEFusion(Fusion):
@@ -96,23 +108,23 @@ class GCEFusion(Fusion):
         super().__init__(config)
         width = config.feature_dim
         self.feature_dim = width
-        self.global_feature_dim = config.semantic_dim
+        self.global_feature_dim = config.semantics
         self.geometry: nn.Module | None = None
         self.geometry_adapter: nn.Module | None = None
         self.semantic_adapter: nn.Module | None = None
         geometry_width = 0
-        if config.use_geometry:
+        if config.geometry_on:
             from gce.registry import get_registry
 
             self.geometry = get_registry().build(
                 "gce.encoders", config.geometry_encoder, path="fusion.geometry_encoder"
             )
-            geometry_width = config.geometry_dim if config.semantic_dim else width
+            geometry_width = config.geometry_dim if config.semantics else width
             encoder_width = int(self.geometry.out_dim)
             if encoder_width != geometry_width:
                 self.geometry_adapter = nn.Linear(encoder_width, geometry_width)
-        if config.semantic_dim:
-            self.semantic_adapter = nn.Linear(config.semantic_dim, width - geometry_width)
+        if config.semantics:
+            self.semantic_adapter = nn.Linear(config.semantics, width - geometry_width)
         self.keypoint_position = _positional_encoding(config.positional_dim)
         self.global_position = _positional_encoding(config.positional_dim)
         self.projection = nn.Sequential(
@@ -189,6 +201,7 @@ class NoFusion(Fusion):
 
     Config = NoFusionConfig
     prototype_tokens = None
+    consumes_prior = False
 
     def __init__(self, config: NoFusionConfig) -> None:
         super().__init__(config)

@@ -122,11 +122,13 @@ class Fusion(Component):
     Attributes:
         prototype_tokens: Image-encoder token type the semantic prototype must be built from
             (``"key"``, ``"value"``, ...), or ``None`` for a fusion that uses no semantics.
+        consumes_prior: Whether the fusion reads the prior at all (``none`` does not).
         feature_dim: C, the keypoint feature width (input and output).
         global_feature_dim: Cg, the width of the global features it consumes (0: none).
     """
 
     prototype_tokens: str | None = None
+    consumes_prior: bool = True
     feature_dim: int
     global_feature_dim: int = 0
 

@@ -27,6 +27,7 @@ def build_trainer(
     max_epochs: int,
     callbacks: Sequence[Callback] = (),
     checkpoint_every_n_epochs: int | None = None,
+    checkpoints: bool = True,
     **overrides: Any,
 ) -> pl.Trainer:
     """Return a Trainer configured by the recipe for one stage run.
@@ -39,17 +40,20 @@ def build_trainer(
         max_epochs: The stage's epoch budget.
         callbacks: Extra callbacks.
         checkpoint_every_n_epochs: Also keep a checkpoint every n epochs (None: last only).
+        checkpoints: Write checkpoints at all (off for evaluation-only runs).
         **overrides: Trainer arguments that win over the recipe (e.g. ``devices=1`` for a
             single-device test run).
     """
     config = loaded.recipe.trainer
-    checkpoints = [
-        ModelCheckpoint(
-            dirpath=run_dir / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1
+    savers: list[Callback] = []
+    if checkpoints:
+        savers.append(
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1
+            )
         )
-    ]
-    if checkpoint_every_n_epochs:
-        checkpoints.append(
+    if checkpoints and checkpoint_every_n_epochs:
+        savers.append(
             ModelCheckpoint(
                 dirpath=run_dir / "checkpoints",
                 filename="epoch{epoch:04d}",
@@ -58,7 +62,7 @@ def build_trainer(
                 every_n_epochs=checkpoint_every_n_epochs,
             )
         )
-    all_callbacks: list[Callback] = [*checkpoints, *callbacks]
+    all_callbacks: list[Callback] = [*savers, *callbacks]
     if config.enable_progress_bar:
         from lightning.pytorch.callbacks import RichProgressBar
 
@@ -79,6 +83,7 @@ def build_trainer(
         "logger": make_loggers(loaded, stage, run_dir, run_name),
         "callbacks": all_callbacks,
         "enable_model_summary": False,
+        "enable_checkpointing": checkpoints,
     }
     if config.limit_train_batches is not None:
         arguments["limit_train_batches"] = config.limit_train_batches

@@ -1,0 +1,247 @@
+"""The GCE-Pose network (paper §3, Fig. 2): AG-Pose's keypoint core with the GCE fusion.
+
+Forward pass, per object (agpose-spec §1, §7.3):
+
+1. Centre the (augmented) observed points on ``center`` (agpose-spec §1.2).
+2. Robust partial features (§3.1): PointNet++ geometry (C1 = 128) ⊕ image tokens at the
+   points projected to C2 = 128 (:class:`~gce.models.image_features.PointImageFeatures`,
+   computed at the chosen pixels only) → F_partial (B, N, C = 256), geometry first.
+3. IAKD keypoints (M = 96) and GAFA aggregation (§3.1).
+4. The keypoint reconstructor reads the GAFA features (before the fusion), as in AG-Pose.
+5. The prior (§3.2) gives the global points and semantics from the **un-augmented** centred
+   cloud; the fusion (§3.3, eqs. 10-14) enhances the keypoint features with them.
+6. NOCS predictor and pose/size head (§3.4) read the enhanced features.
+
+All outputs are in the network's input frame (the augmented camera frame during training);
+the pose task maps them back with the batch's augmentation transform.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from gce.models.gafa import GeometricAwareFeatureAggregator
+from gce.models.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor
+from gce.models.image_features import PointImageFeatures
+from gce.models.interfaces import Fusion, ImageEncoder, PointEncoder, Prior
+from gce.models.keypoints import KeypointDetector
+
+
+@dataclasses.dataclass
+class NetworkConfig:
+    """Widths and counts of the keypoint core (defaults: the paper / AG-Pose).
+
+    Attributes:
+        feature_dim: C, keypoint feature width (256 = C1 geometry + C2 image).
+        image_feature_dim: C2, image features per point after the projection (128).
+        num_keypoints: M, learnable keypoint queries (96).
+        attention_heads: Heads of every attention block (4).
+        attention_ffn: FFN width of the attention blocks (256).
+        detector_blocks: IAKD cross/self-attention blocks (4).
+        detector_temperature: IAKD heat-map temperature (0.1).
+        gafa_neighbours: k of each GAFA block ((16, 32)).
+        gafa_tau: GAFA cosine divisor (5.0).
+        nocs_hidden: NOCS predictor hidden width (512).
+        nocs_blocks: NOCS predictor self-attention blocks (2).
+        nocs_bins: Soft-argmax bins per axis (64).
+        reconstructor_hidden: Keypoint reconstructor hidden width (512).
+        points_per_keypoint: Points the reconstructor decodes per keypoint (10).
+        pose_hidden: Pose/size head hidden width (512).
+        pose_bottleneck: Pose/size head bottleneck width (256).
+        image_projection_order: ``project_first`` (fewest FLOPs) or ``sample_first``
+            (AG-Pose's order); equal outputs up to float rounding.
+    """
+
+    feature_dim: int = 256
+    image_feature_dim: int = 128
+    num_keypoints: int = 96
+    attention_heads: int = 4
+    attention_ffn: int = 256
+    detector_blocks: int = 4
+    detector_temperature: float = 0.1
+    gafa_neighbours: tuple[int, ...] = (16, 32)
+    gafa_tau: float = 5.0
+    nocs_hidden: int = 512
+    nocs_blocks: int = 2
+    nocs_bins: int = 64
+    reconstructor_hidden: int = 512
+    points_per_keypoint: int = 10
+    pose_hidden: int = 512
+    pose_bottleneck: int = 256
+    image_projection_order: str = "project_first"
+
+    def __post_init__(self) -> None:
+        if not 0 < self.image_feature_dim < self.feature_dim:
+            raise ValueError(
+                f"image_feature_dim must lie in (0, feature_dim={self.feature_dim}), got "
+                f"{self.image_feature_dim}"
+            )
+        if self.feature_dim % self.attention_heads:
+            raise ValueError("feature_dim must be divisible by attention_heads")
+
+    @property
+    def point_feature_dim(self) -> int:
+        """C1, the width the point encoder must output."""
+        return self.feature_dim - self.image_feature_dim
+
+
+class NetworkOutput(NamedTuple):
+    """Outputs in the network's input frame (metres), see the module docstring."""
+
+    keypoints: Tensor
+    keypoint_nocs: Tensor
+    reconstruction: Tensor
+    reconstruction_delta: Tensor
+    rotation: Tensor
+    translation: Tensor
+    size: Tensor
+    heatmap: Tensor
+
+
+class GCEPoseNet(nn.Module):
+    """GCE-Pose: AG-Pose keypoints + global-context fusion + NOCS and pose/size heads.
+
+    Args:
+        config: Widths and counts of the core.
+        num_categories: Classes of the dataset (per-category NOCS heads).
+        image_encoder: Image encoder (frozen DINOv2, or a demo encoder).
+        point_encoder: Per-point geometry encoder with ``out_dim == C1``.
+        prior: Global-context prior (Table 2 row); ``none`` for the AG-Pose baseline.
+        fusion: Fusion of keypoint features with the prior (``none`` passes through).
+        observation_tokens: Image-encoder token type of the observation (paper: ``value``;
+            AG-Pose: ``prenorm``).
+    """
+
+    def __init__(
+        self,
+        config: NetworkConfig,
+        num_categories: int,
+        image_encoder: ImageEncoder,
+        point_encoder: PointEncoder,
+        prior: Prior,
+        fusion: Fusion,
+        observation_tokens: str | None = None,
+    ) -> None:
+        super().__init__()
+        c = config
+        if point_encoder.out_dim != c.point_feature_dim:
+            raise ValueError(
+                f"the point encoder outputs {point_encoder.out_dim} channels but the network "
+                f"needs feature_dim - image_feature_dim = {c.point_feature_dim}"
+            )
+        if fusion.feature_dim != c.feature_dim:
+            raise ValueError(
+                f"the fusion works on {fusion.feature_dim}-d features, the network on "
+                f"{c.feature_dim}-d ones; set the fusion's feature_dim to {c.feature_dim}"
+            )
+        if observation_tokens is not None and observation_tokens not in image_encoder.token_types:
+            raise ValueError(
+                f"the image encoder offers token types {image_encoder.token_types}, not "
+                f"{observation_tokens!r}"
+            )
+        self.config = c
+        self.observation_tokens = observation_tokens
+        self.image_encoder = image_encoder
+        self.point_encoder = point_encoder
+        self.feature_mlp = PointImageFeatures(
+            image_encoder.out_dim, c.image_feature_dim, order=c.image_projection_order
+        )
+        self.IAKD = KeypointDetector(
+            KeypointDetector.Config(
+                num_keypoints=c.num_keypoints,
+                dim=c.feature_dim,
+                num_blocks=c.detector_blocks,
+                num_heads=c.attention_heads,
+                dim_ffn=c.attention_ffn,
+                temperature=c.detector_temperature,
+            )
+        )
+        self.GAFA = GeometricAwareFeatureAggregator(
+            GeometricAwareFeatureAggregator.Config(
+                dim=c.feature_dim, neighbours=tuple(c.gafa_neighbours), tau=c.gafa_tau
+            )
+        )
+        self.reconstructor = Reconstructor(
+            Reconstructor.Config(
+                dim=c.feature_dim,
+                hidden=c.reconstructor_hidden,
+                points_per_keypoint=c.points_per_keypoint,
+            )
+        )
+        self.prior = prior
+        self.fusion = fusion
+        self.nocs_predictor = NOCSPredictor(
+            NOCSPredictor.Config(
+                dim=c.feature_dim,
+                hidden=c.nocs_hidden,
+                num_blocks=c.nocs_blocks,
+                num_heads=c.attention_heads,
+                dim_ffn=c.attention_ffn,
+                num_categories=num_categories,
+                bins=c.nocs_bins,
+            )
+        )
+        self.estimator = PoseSizeEstimator(
+            PoseSizeEstimator.Config(
+                dim=c.feature_dim, hidden=c.pose_hidden, bottleneck=c.pose_bottleneck
+            )
+        )
+
+    def image_tokens(self, image: Tensor) -> Tensor:
+        """Run the image encoder (without autograd when it has no trainable weights)."""
+        trainable = any(p.requires_grad for p in self.image_encoder.parameters())
+        with torch.set_grad_enabled(trainable and torch.is_grad_enabled()):
+            return self.image_encoder(image, token_type=self.observation_tokens)
+
+    def forward(
+        self,
+        points: Tensor,
+        center: Tensor,
+        image: Tensor,
+        choose: Tensor,
+        category: Tensor,
+        observed: Tensor | None = None,
+    ) -> NetworkOutput:
+        """Predict keypoints, NOCS, reconstruction and pose for a batch of objects.
+
+        Args:
+            points: ``(B, N, 3)`` observed points in the input frame (augmented in training).
+            center: ``(B, 3)`` the centroid to subtract (agpose-spec §1.2).
+            image: ``(B, C_in, S, S)`` the image encoder's input crop.
+            choose: ``(B, N)`` int64 pixel index of each point in the ``S x S`` crop.
+            category: ``(B,)`` int64 class ids.
+            observed: ``(B, N, 3)`` un-augmented points for the prior (default ``points``).
+
+        Returns:
+            Outputs in the input frame; translation is the object centre (``center`` added).
+        """
+        offset = center[:, None, :]
+        centred = points - offset
+        tokens = self.image_tokens(image)
+        image_features = self.feature_mlp(tokens, choose, (image.shape[-2], image.shape[-1]))
+        point_features = self.point_encoder(centred, None)
+        features = torch.cat([point_features, image_features], dim=-1)
+        detected = self.IAKD(centred, features)
+        keypoint_features = self.GAFA(detected.features, detected.xyz, features, centred)
+        reconstruction, delta = self.reconstructor(detected.xyz, keypoint_features)
+        prior_points = centred if observed is None else observed - offset
+        context = self.prior(prior_points, category)
+        keypoint_features = self.fusion(
+            detected.xyz, keypoint_features, context.xyz, context.semantic
+        )
+        nocs = self.nocs_predictor(keypoint_features, category)
+        rotation, translation, size = self.estimator(detected.xyz, nocs, keypoint_features)
+        return NetworkOutput(
+            keypoints=detected.xyz + offset,
+            keypoint_nocs=nocs,
+            reconstruction=reconstruction + offset,
+            reconstruction_delta=delta,
+            rotation=rotation,
+            translation=translation + center,
+            size=size,
+            heatmap=detected.heatmap,
+        )

@@ -1,0 +1,1 @@
+"""The pipeline's stages: each builds its DataModule, task and Trainer from the recipe."""

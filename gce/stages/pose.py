@@ -1,0 +1,168 @@
+"""The ``pose`` stage: train GCE-Pose, then test on one device and keep the table (paper §4).
+
+Builds the network from the recipe's ``pose`` components, binds the prior to the shape-stage
+artifacts (when the prior uses them), trains for ``pose.epochs`` and reports the last epoch, as
+the paper does; checkpoints are never selected on a test split. The test runs on a single
+device (a distributed sampler pads and double counts) and writes one standard result pickle
+per image into the artifact, plus the metric tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gce.pipeline import Stage, StageContext
+from gce.recipe_schema import PoseConfig
+from gce.registry import Registry
+
+NETWORK_FILE = "network.pt"
+RESULTS_DIR = "results"
+
+
+def build_network(pose: PoseConfig, num_categories: int, registry: Registry) -> Any:
+    """Instantiate the GCE-Pose network of a validated pose section."""
+    from gce.models.fusion import GCEFusionConfig
+    from gce.models.gce_pose import GCEPoseNet
+
+    prior = pose.prior.build(registry)
+    fusion_spec = pose.fusion
+    config = fusion_spec.config
+    if isinstance(config, GCEFusionConfig):  # fill the switches that follow the prior
+        config = dataclasses.replace(
+            config,
+            use_geometry=prior.geometry if config.use_geometry is None else config.use_geometry,
+            semantic_dim=prior.semantic_dim if config.semantic_dim is None else config.semantic_dim,
+        )
+    fusion = registry.get("gce.fusions", fusion_spec.name)(config)
+    return GCEPoseNet(
+        pose.network,
+        num_categories,
+        pose.image_encoder.build(registry),
+        pose.point_encoder.build(registry),
+        prior,
+        fusion,
+        pose.observation_tokens,
+    )
+
+
+class PoseStage(Stage):
+    """Train and test the pose network."""
+
+    name = "pose"
+
+    @property
+    def consumes(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The shape stages, when the prior reads them."""
+        prior = self.loaded.registry.get("gce.priors", self._pose.prior.name)
+        return () if prior.points is None else ("shape_stage1", "prototypes", "shape_stage2")
+
+    @property
+    def _pose(self) -> PoseConfig:
+        pose = self.loaded.recipe.pose
+        return pose if pose is not None else PoseConfig()
+
+    def config(self) -> Any:
+        """The pose section, the data node, the protocol and the result-changing trainer keys."""
+        recipe = self.loaded.recipe
+        trainer = recipe.trainer
+        return {
+            "seed": self._pose.seed,
+            "pose": self._pose,
+            "data": recipe.data,
+            "evaluation": recipe.evaluation,
+            "trainer": {
+                "precision": trainer.precision,
+                "devices": trainer.devices,
+                "num_nodes": trainer.num_nodes,
+                "strategy": trainer.strategy,
+                "limit_train_batches": trainer.limit_train_batches,
+                "sync_batchnorm": trainer.sync_batchnorm,
+            },
+        }
+
+    def data_paths(self) -> list[Path]:
+        """The dataset root."""
+        return [Path(self.loaded.recipe.data.config.root)]
+
+    def run(self, context: StageContext) -> dict[str, Any]:
+        """Train, test on one device, write network, results and tables."""
+        from gce.metrics.tables import rich_table, write_tables
+        from gce.models.losses import PoseLoss
+        from gce.tasks.pose import PoseTask
+        from gce.tasks.trainer import build_trainer
+
+        recipe, registry, pose = self.loaded.recipe, self.loaded.registry, self._pose
+        datamodule = recipe.data.build(registry)
+        network = build_network(pose, len(datamodule.reader.categories), registry)
+        if self.consumes:
+            from gce.shape_bank import load_shape_bank
+
+            network.prior.bind(load_shape_bank(context.inputs, network.fusion.prototype_tokens))
+        context.log(describe_encoders(network))
+        datamodule.setup("fit")
+        batches = len(datamodule.train_dataloader())
+        steps = pose.steps_per_epoch or batches
+        results_dir = context.artifact_dir / RESULTS_DIR
+        task = PoseTask(
+            network,
+            PoseLoss(pose.loss),
+            pose.optimizer,
+            recipe.evaluation.protocol,
+            "legacy" if recipe.evaluation.iou == "both" else recipe.evaluation.iou,
+            total_steps=steps * pose.epochs,
+            results_dir=results_dir,
+        )
+        extra = {"limit_train_batches": pose.steps_per_epoch} if pose.steps_per_epoch else {}
+        trainer = build_trainer(
+            self.loaded,
+            self.name,
+            context.run_dir,
+            context.run_name,
+            pose.epochs,
+            checkpoint_every_n_epochs=pose.checkpoint_every_n_epochs,
+            **extra,
+        )
+        trainer.fit(task, datamodule=datamodule)
+        tester = build_trainer(
+            self.loaded,
+            self.name,
+            context.run_dir / "test",
+            context.run_name,
+            pose.epochs,
+            devices=1,
+            strategy="auto",
+            num_nodes=1,
+            checkpoints=False,
+        )
+        tester.test(task, datamodule=datamodule, verbose=False)
+        torch.save(network.state_dict(), context.artifact_dir / NETWORK_FILE)
+        result = task.last_test_result
+        write_tables(result, context.artifact_dir)
+        from rich.console import Console
+
+        Console(stderr=True).print(rich_table(result))
+        (context.artifact_dir / "test_metrics.json").write_text(
+            json.dumps(task.last_test_metrics, indent=2)
+        )
+        last = context.run_dir / "checkpoints" / "last.ckpt"
+        if last.is_file():
+            shutil.copy2(last, context.artifact_dir / "last.ckpt")
+        return {"test": task.last_test_metrics, "train_steps": steps * pose.epochs}
+
+
+def describe_encoders(network: Any) -> str:
+    """One line saying which image encoder runs and whether it is pretrained."""
+    encoder = network.image_encoder
+    name = type(encoder).__name__
+    if getattr(encoder, "pretrained", False):
+        return f"image encoder: {name} (pretrained weights)"
+    return (
+        f"image encoder: {name} — NOT PRETRAINED (random or oracle features: numbers are a "
+        "pipeline check, not comparable with the paper's)"
+    )

@@ -1,0 +1,273 @@
+"""The pose stage's LightningModule: GCE-Pose training, validation and test (paper §3.5, §4).
+
+Thin glue over :class:`~gce.models.gce_pose.GCEPoseNet` and
+:class:`~gce.models.losses.PoseLoss`:
+
+- training: the batch arrives augmented (:mod:`gce.data.augment`); the network predicts in the
+  augmented frame; predictions are mapped back to the camera frame before the loss, as
+  AG-Pose does (agpose-spec §1.12). A non-finite loss stops training naming the step and term.
+- optimiser: Adam with a per-iteration CyclicLR ``triangular2`` schedule, 2e-5 <-> 5e-4,
+  half-cycle = total steps / 6 (AG-Pose's 14,250 iterations at 150 epochs on HouseCat6D).
+- validation / test: per-image result dicts in the standard format, scored by
+  :class:`~gce.metrics.posemap.PoseMAP` with the dataset's protocol; test also writes one
+  result pickle per image (``<scene>/<frame>.pkl``) that ``gce evaluate`` scores identically.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import Tensor
+
+from gce.data.augment import pose_to_camera
+from gce.metrics.posemap import PoseMAP
+from gce.metrics.results_io import write_result
+from gce.models.gce_pose import GCEPoseNet, NetworkOutput
+from gce.models.losses import PoseLoss, PosePrediction, PoseTarget, check_finite
+from gce.recipe_schema import OptimizerConfig
+
+
+def to_camera_points(points: Tensor, batch: dict[str, Any]) -> Tensor:
+    """Map points of the augmented frame back to the camera frame (inverse similarity)."""
+    rotation, scale = batch["aug_rotation"], batch["aug_scale"]
+    translation = batch["aug_translation"]
+    return (points - translation[:, None, :]) @ rotation / scale[:, None, None]
+
+
+def nocs_transform(rotation: np.ndarray, translation: np.ndarray, size: np.ndarray):
+    """Return the standard result-file ``RT = [‖s‖R | t]`` and ``scales = s / ‖s‖``."""
+    norm = float(np.linalg.norm(size))
+    transform = np.eye(4)
+    transform[:3, :3] = rotation * norm
+    transform[:3, 3] = translation
+    return transform, size / max(norm, 1e-12)
+
+
+class PoseTask(pl.LightningModule):
+    """Trains and evaluates the GCE-Pose network.
+
+    Args:
+        network: The assembled network.
+        loss: The loss (paper or AG-Pose variant).
+        optimizer: Learning-rate schedule settings.
+        protocol: Evaluation protocol name (``housecat6d`` or ``nocs``).
+        iou: IoU variant of the validation metric.
+        total_steps: Optimiser steps of the whole run (sets the cycle length).
+        results_dir: Where ``test`` writes result pickles (None: do not write).
+    """
+
+    def __init__(
+        self,
+        network: GCEPoseNet,
+        loss: PoseLoss,
+        optimizer: OptimizerConfig,
+        protocol: str,
+        iou: str = "legacy",
+        total_steps: int = 1,
+        results_dir: Path | None = None,
+    ) -> None:
+        super().__init__()
+        self.network = network
+        self.loss = loss
+        self.optimizer_config = optimizer
+        self.total_steps = max(int(total_steps), 1)
+        self.results_dir = results_dir
+        self.val_metric = PoseMAP(protocol=protocol, iou=iou)
+        self.test_metric = PoseMAP(protocol=protocol, iou=iou)
+        self._records: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        self.last_test_metrics: dict[str, float] = {}
+
+    # ----------------------------------------------------------------- forward
+    def predict_batch(self, batch: dict[str, Any]) -> tuple[NetworkOutput, PosePrediction]:
+        """Run the network and map its outputs to the camera frame."""
+        encoder = self.network.image_encoder
+        out = self.network(
+            points=batch["points"],
+            center=batch["center"],
+            image=batch[encoder.input_key],
+            choose=batch["choose"],
+            category=batch["category"],
+            observed=batch.get("points_camera"),
+        )
+        rotation, translation, size = pose_to_camera(out.rotation, out.translation, out.size, batch)
+        prediction = PosePrediction(
+            keypoints=to_camera_points(out.keypoints, batch),
+            keypoint_nocs=out.keypoint_nocs,
+            reconstruction=to_camera_points(out.reconstruction, batch),
+            rotation=rotation,
+            translation=translation,
+            size=size,
+            reconstruction_delta=out.reconstruction_delta,
+        )
+        return out, prediction
+
+    @staticmethod
+    def target(batch: dict[str, Any]) -> PoseTarget:
+        """The labels of a batch, camera frame; the model cloud in NOCS units."""
+        size = batch["size"]
+        return PoseTarget(
+            points=batch.get("points_camera", batch["points"]),
+            rotation=batch["rotation"],
+            translation=batch["translation"],
+            size=size,
+            symmetric=batch.get("symmetric"),
+            model=batch["model_points"] / size.norm(dim=-1)[:, None, None],
+        )
+
+    # ---------------------------------------------------------------- training
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        """One optimiser step on the paper's (or AG-Pose's) loss."""
+        _, prediction = self.predict_batch(batch)
+        terms = self.loss(prediction, self.target(batch))
+        try:
+            check_finite(terms)
+        except FloatingPointError as error:
+            raise FloatingPointError(
+                f"training stopped at global step {self.global_step} (epoch {self.current_epoch}, "
+                f"batch {batch_idx}): {error}. Lower the learning rate or check the batch's data."
+            ) from error
+        batch_size = batch["points"].shape[0]
+        self.log_dict(
+            {f"train/{k}": v.detach() for k, v in terms.items()},
+            batch_size=batch_size,
+            on_step=True,
+            on_epoch=True,
+            sync_dist=False,
+        )
+        self.log(
+            "train/lr",
+            self.trainer.optimizers[0].param_groups[0]["lr"],
+            on_step=True,
+            on_epoch=False,
+            batch_size=batch_size,
+        )
+        return terms["total"]
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        """Adam + per-iteration CyclicLR triangular2."""
+        config = self.optimizer_config
+        trainable = [p for p in self.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(trainable, lr=config.base_lr, weight_decay=config.weight_decay)
+        half_cycle = max(self.total_steps // (2 * config.cycles), 1)
+        scheduler = torch.optim.lr_scheduler.CyclicLR(
+            optimizer,
+            base_lr=config.base_lr,
+            max_lr=config.max_lr,
+            step_size_up=half_cycle,
+            mode="triangular2",
+            cycle_momentum=False,
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
+        }
+
+    # ------------------------------------------------------------- evaluation
+    def _collect(self, batch: dict[str, Any], split: str) -> None:
+        _, prediction = self.predict_batch(batch)
+        for i, key in enumerate(batch["image_key"]):
+            self._records[split].append(
+                {
+                    "key": key,
+                    "category": int(batch["category"][i]),
+                    "score": float(batch["score"][i]) if "score" in batch else 1.0,
+                    "rotation": prediction.rotation[i].double().cpu().numpy(),
+                    "translation": prediction.translation[i].double().cpu().numpy(),
+                    "size": prediction.size[i].double().cpu().numpy(),
+                }
+            )
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Collect predictions of the validation split."""
+        self._collect(batch, "val")
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Collect predictions of the test split."""
+        self._collect(batch, "test")
+
+    def _result_dicts(self, split: str, dataset_key: str) -> list[tuple[str, dict[str, Any]]]:
+        dataset = self.trainer.datamodule.datasets[dataset_key]
+        by_image: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for record in self._records.pop(split, []):
+            by_image[record["key"]].append(record)
+        results = []
+        for key in sorted(by_image):
+            results.append((key, image_result(dataset.frame_ground_truth(key), by_image[key])))
+        return results
+
+    def on_validation_epoch_end(self) -> None:
+        """Score the epoch's validation predictions with the protocol."""
+        if self.trainer.sanity_checking:
+            self._records.pop("val", None)
+            return
+        results = self._result_dicts("val", "val")
+        if not results:
+            return
+        self.val_metric.update([k for k, _ in results], [r for _, r in results])
+        metrics = self.val_metric.compute()
+        self.val_metric.reset()
+        self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, rank_zero_only=True)
+
+    def on_test_epoch_end(self) -> None:
+        """Score the test split, keep the table, write result pickles."""
+        results = self._result_dicts("test", "test")
+        if self.results_dir is not None:
+            for key, result in results:
+                write_result(Path(self.results_dir) / f"{key}.pkl", result)
+        self.test_metric.update([k for k, _ in results], [r for _, r in results])
+        metrics = self.test_metric.compute()
+        self.last_test_result = self.test_metric.last_result
+        self.test_metric.reset()
+        self.last_test_metrics = {k: float(v) for k, v in metrics.items()}
+        self.log_dict(
+            {f"test/{k}": v for k, v in self.last_test_metrics.items()}, rank_zero_only=True
+        )
+
+
+def image_result(ground_truth: list[Any], predictions: list[dict[str, Any]]) -> dict[str, Any]:
+    """One image's standard result dict (class ids 1-based, 0 is background).
+
+    Args:
+        ground_truth: The frame's GT :class:`~gce.data.records.InstanceLabel` list, including
+            objects too small to predict (they count as misses).
+        predictions: Camera-frame predictions with ``category``, ``score``, ``rotation``,
+            ``translation``, ``size``.
+    """
+    gt_rt, gt_scales = (
+        zip(
+            *(
+                nocs_transform(
+                    np.asarray(g.rotation, np.float64),
+                    np.asarray(g.translation, np.float64),
+                    np.asarray(g.size, np.float64),
+                )
+                for g in ground_truth
+            ),
+            strict=True,
+        )
+        if ground_truth
+        else ((), ())
+    )
+    pred_rt, pred_scales = (
+        zip(
+            *(nocs_transform(p["rotation"], p["translation"], p["size"]) for p in predictions),
+            strict=True,
+        )
+        if predictions
+        else ((), ())
+    )
+    return {
+        "gt_class_ids": np.array([g.category + 1 for g in ground_truth], dtype=np.int32),
+        "gt_RTs": np.array(gt_rt, dtype=np.float64).reshape(-1, 4, 4),
+        "gt_scales": np.array(gt_scales, dtype=np.float64).reshape(-1, 3),
+        "gt_handle_visibility": np.ones(len(ground_truth), dtype=np.int32),
+        "pred_class_ids": np.array([p["category"] + 1 for p in predictions], dtype=np.int32),
+        "pred_RTs": np.array(pred_rt, dtype=np.float64).reshape(-1, 4, 4),
+        "pred_scales": np.array(pred_scales, dtype=np.float64).reshape(-1, 3),
+        "pred_scores": np.array([p["score"] for p in predictions], dtype=np.float64),
+    }

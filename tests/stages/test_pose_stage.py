@@ -1,0 +1,89 @@
+"""The pose stage end to end on tiny SynthCat: fit, test table, result files, reuse."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gce.cli import main
+from gce.metrics.evaluate import evaluate_path
+
+TINY_POSE = """
+stages: [pose]
+paths: {{runs: {runs}}}
+trainer: {{accelerator: cpu, devices: 1, enable_progress_bar: false, log_every_n_steps: 1}}
+evaluation: {{protocol: housecat6d, iou: legacy}}
+data:
+  name: synthcat
+  root: {root}
+  batch_size: 4
+  eval_batch_size: 8
+  num_workers: 0
+  num_points: 128
+  model_points: 128
+  image_size: 56
+pose:
+  image_encoder: {{name: vit_demo, embed_dim: 24, depth: 1, num_heads: 2, image_size: 56}}
+  observation_tokens: value
+  point_encoder:
+    name: pointnet2_msg
+    npoints: [32, 8]
+    radii: [[0.05, 0.1], [0.1, 0.2]]
+    nsamples: [[4, 8], [4, 8]]
+    sa_mlps: [[[8, 16], [8, 16]], [[16, 16], [16, 16]]]
+    fp_mlps: [[16, 16], [32]]
+  prior: {{name: none}}
+  fusion: {{name: none, feature_dim: 32}}
+  network:
+    feature_dim: 32
+    image_feature_dim: 16
+    num_keypoints: 8
+    attention_ffn: 32
+    detector_blocks: 1
+    gafa_neighbours: [4]
+    nocs_hidden: 32
+    nocs_blocks: 1
+    nocs_bins: 16
+    reconstructor_hidden: 32
+    points_per_keypoint: 2
+    pose_hidden: 32
+    pose_bottleneck: 16
+  epochs: 2
+  checkpoint_every_n_epochs: null
+"""
+
+
+@pytest.fixture
+def recipe(tmp_path: Path, synthcat_root: Path) -> Path:
+    path = tmp_path / "tiny_pose.yaml"
+    path.write_text(TINY_POSE.format(runs=tmp_path / "runs", root=synthcat_root))
+    return path
+
+
+def test_fit_trains_tests_and_writes_result_files(
+    recipe: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["fit", str(recipe)]) == 0
+    store = tmp_path / "runs" / "artifacts" / "pose"
+    (artifact,) = [p for p in store.iterdir() if not p.name.startswith(".")]
+    record = json.loads((artifact / "artifact.json").read_text())
+    logged = json.loads((artifact / "test_metrics.json").read_text())
+    assert record["test"] == logged and "5deg2cm" in logged
+    assert (artifact / "network.pt").is_file() and (artifact / "last.ckpt").is_file()
+    results = sorted((artifact / "results").rglob("*.pkl"))
+    assert results and all(p.parent.name.startswith("test_scene") for p in results)
+    # the written result files score exactly as the logged table
+    (scored,) = evaluate_path(artifact / "results", "housecat6d", iou="legacy")
+    table = scored.metrics()
+    for name, value in logged.items():
+        assert table[name]["mean"] == pytest.approx(value, nan_ok=True), name
+    written = json.loads((artifact / "metrics.json").read_text())
+    assert written["ap"] == json.loads(json.dumps(scored.to_json()))["ap"]
+    assert "NOT PRETRAINED" in capsys.readouterr().err
+    metrics_csv = next((tmp_path / "runs" / "tiny_pose" / "pose").rglob("metrics.csv"))
+    assert "train/total" in metrics_csv.read_text().splitlines()[0]
+
+    assert main(["fit", str(recipe)]) == 0
+    assert "skipped" in capsys.readouterr().err
