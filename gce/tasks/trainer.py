@@ -84,6 +84,8 @@ def build_trainer(
         "callbacks": all_callbacks,
         "enable_model_summary": False,
         "enable_checkpointing": checkpoints,
+        # gce's EpochSampler shards by rank and seeds by epoch itself (exact resume)
+        "use_distributed_sampler": False,
     }
     if config.limit_train_batches is not None:
         arguments["limit_train_batches"] = config.limit_train_batches
