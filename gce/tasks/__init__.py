@@ -1,0 +1,1 @@
+"""Training glue: the LightningModules of the shape stages and the pose network."""
