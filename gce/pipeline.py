@@ -28,6 +28,7 @@ from gce.recipe import LoadedRecipe
 from gce.recipe_schema import STAGE_NAMES
 
 STAGES: dict[str, str] = {
+    "shape_stage1": "gce.stages.shape_stage1:ShapeStage1Stage",
     "pose": "gce.stages.pose:PoseStage",
 }
 """Stage name -> ``module:Class`` of its :class:`Stage` (imported lazily)."""

@@ -18,6 +18,7 @@ from typing import Any, Literal
 from gce.models.gce_pose import NetworkConfig
 from gce.models.losses import PoseLoss
 from gce.schema import component_field
+from gce.stage_configs import ShapeStage1Config
 
 STAGE_NAMES = ("shape_stage1", "prototypes", "shape_stage2", "pose")
 """The pipeline's stages, in the order they must run."""
@@ -194,7 +195,7 @@ class Recipe:
     trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
     data: Any = component_field("gce.datasets", None)
     evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
-    shape_stage1: dict[str, Any] | None = None
+    shape_stage1: ShapeStage1Config | None = None
     prototypes: dict[str, Any] | None = None
     shape_stage2: dict[str, Any] | None = None
     pose: PoseConfig | None = None

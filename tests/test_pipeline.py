@@ -14,21 +14,28 @@ from gce.recipe import load_recipe
 
 @pytest.fixture
 def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_registry):
+    from helpers import fake_stages
+
     monkeypatch.setattr(
         pipeline,
         "STAGES",
         {
             "shape_stage1": "helpers.fake_stages:FakeStage1",
-            "prototypes": "helpers.fake_stages:FakePrototypes",
+            "pose": "helpers.fake_stages:FakePose",
         },
     )
     data = tmp_path / "data"
     data.mkdir()
     (data / "a.txt").write_text("x")
+    monkeypatch.setitem(fake_stages.DATA, "root", data)
+    monkeypatch.setitem(fake_stages.DATA, "fail", set())
     recipe = tmp_path / "r.yaml"
     recipe.write_text(
-        f"stages: [shape_stage1, prototypes]\npaths: {{runs: {tmp_path / 'runs'}}}\n"
-        f"shape_stage1: {{seed: 11, data: {data}}}\nprototypes: {{seed: 5, data: {data}}}\n"
+        f"stages: [shape_stage1, pose]\npaths: {{runs: {tmp_path / 'runs'}}}\n"
+        "shape_stage1: {seed: 11}\n"
+        "pose:\n  seed: 5\n  image_encoder: {name: fake_points}\n"
+        "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
+        "  fusion: {name: fake_fusion}\n"
     )
     return recipe, data, tmp_path / "runs.log"
 
@@ -47,9 +54,9 @@ def test_second_fit_skips_and_force_reruns(setup) -> None:
     recipe, _, log = setup
     results, _ = fit(recipe)
     assert [r.skipped for r in results] == [False, False]
-    assert runs(log) == ["shape_stage1", "prototypes"]
-    stage1, protos = results
-    out = json.loads((protos.artifact.path / "out.json").read_text())
+    assert runs(log) == ["shape_stage1", "pose"]
+    stage1, pose = results
+    out = json.loads((pose.artifact.path / "out.json").read_text())
     assert out == {"seed": 5, "inputs": {"shape_stage1": stage1.artifact.hash}}
     record = stage1.artifact.record()
     assert record["metric"] == 1.5 and record["config"]["seed"] == 11
@@ -57,17 +64,17 @@ def test_second_fit_skips_and_force_reruns(setup) -> None:
 
     results, lines = fit(recipe)
     assert [r.skipped for r in results] == [True, True]
-    assert "skipped" in lines[0] and runs(log) == ["shape_stage1", "prototypes"]
+    assert "skipped" in lines[0] and runs(log) == ["shape_stage1", "pose"]
 
-    results, _ = fit(recipe, only=["prototypes"], force=True)
-    assert [r.stage for r in results] == ["prototypes"] and not results[0].skipped
-    assert runs(log)[-1] == "prototypes" and len(runs(log)) == 3
+    results, _ = fit(recipe, only=["pose"], force=True)
+    assert [r.stage for r in results] == ["pose"] and not results[0].skipped
+    assert runs(log)[-1] == "pose" and len(runs(log)) == 3
 
 
 def test_downstream_change_keeps_upstream(setup) -> None:
     recipe, _, _ = setup
     first, _ = fit(recipe)
-    second, _ = fit(recipe, "prototypes.seed=6")
+    second, _ = fit(recipe, "pose.seed=6")
     assert [r.skipped for r in second] == [True, False]
     assert second[1].artifact.hash != first[1].artifact.hash
 
@@ -90,9 +97,13 @@ def test_data_change_invalidates(setup) -> None:
 
 def test_failed_stage_leaves_no_artifact(setup) -> None:
     recipe, _, _ = setup
+    from helpers import fake_stages
+
+    fake_stages.DATA["fail"].add("pose")
     with pytest.raises(RuntimeError, match="midway"):
-        fit(recipe, "prototypes.fail=true")
-    store = recipe.parent / "runs" / "artifacts" / "prototypes"
+        fit(recipe)
+    fake_stages.DATA["fail"].clear()
+    store = recipe.parent / "runs" / "artifacts" / "pose"
     assert list(store.iterdir()) == []  # neither a final nor a temporary directory
     results, _ = fit(recipe)
     assert [r.skipped for r in results] == [True, False]
@@ -101,10 +112,10 @@ def test_failed_stage_leaves_no_artifact(setup) -> None:
 def test_stage_alone_needs_its_inputs(setup) -> None:
     recipe, _, _ = setup
     with pytest.raises(UserError, match="needs the 'shape_stage1' artifact"):
-        fit(recipe, only=["prototypes"])
+        fit(recipe, only=["pose"])
 
 
 def test_unknown_stage_name_in_only(setup) -> None:
     recipe, _, _ = setup
-    with pytest.raises(UserError, match="--stage pose"):
-        fit(recipe, only=["pose"])
+    with pytest.raises(UserError, match="--stage prototypes"):
+        fit(recipe, only=["prototypes"])
