@@ -34,12 +34,24 @@ class Verb:
 
 
 VERBS: dict[str, Verb] = {
+    "compare": Verb("gce.commands.compare", "one table of test metrics across runs or a sweep"),
     "config": Verb("gce.commands.config", "validate a recipe and print it fully resolved"),
     "evaluate": Verb(
         "gce.metrics.command", "score standard result pickles with the NOCS / HouseCat6D protocol"
     ),
+    "export": Verb("gce.commands.export", "write a self-contained model file from a pose run"),
     "fit": Verb("gce.commands.fit", "run a recipe's stages, reusing finished artifacts"),
+    "import-agpose": Verb(
+        "gce.commands.import_agpose", "convert an official AG-Pose checkpoint into a gce network"
+    ),
+    "test": Verb("gce.commands.test", "test a trained pose stage: result pickles + tables"),
+    "validate": Verb(
+        "gce.commands.test", "run a trained pose stage on the validation split", run="run_validate"
+    ),
     "plugins": Verb("gce.commands.plugins", "list registered encoders, fusions, priors, datasets"),
+    "predict": Verb("gce.commands.predict", "poses and overlays for your own RGB-D frames"),
+    "prototypes": Verb("gce.commands.prototypes", "build the semantic prototypes c_sem"),
+    "sweep": Verb("gce.commands.sweep", "run a grid of overrides x seeds, one process per point"),
 }
 """Top-level verbs."""
 

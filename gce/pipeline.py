@@ -29,6 +29,7 @@ from gce.recipe_schema import STAGE_NAMES
 
 STAGES: dict[str, str] = {
     "shape_stage1": "gce.stages.shape_stage1:ShapeStage1Stage",
+    "prototypes": "gce.stages.prototypes:PrototypesStage",
     "pose": "gce.stages.pose:PoseStage",
 }
 """Stage name -> ``module:Class`` of its :class:`Stage` (imported lazily)."""
@@ -144,6 +145,11 @@ class Pipeline:
         recipe = loaded.recipe
         self.runs_root = Path(recipe.paths.runs)
         self.store = ArtifactStore(recipe.paths.artifacts or self.runs_root / "artifacts")
+        data = recipe.data
+        if data is not None:  # e.g. SynthCat generates itself before anything is hashed
+            prepare = getattr(data.build_class(loaded.registry), "prepare", None)
+            if prepare is not None:
+                prepare(data.config, log)
         self._stages = {name: stage_class(name)(loaded) for name in recipe.stages}
         self._hashes: dict[str, str] = {}
 
@@ -155,6 +161,32 @@ class Pipeline:
             data = fingerprint_data(stage.data_paths())
             self._hashes[name] = artifact_hash(name, stage.config(), inputs, data)
         return self._hashes[name]
+
+    def stage(self, name: str) -> Stage:
+        """The recipe's stage ``name``.
+
+        Raises:
+            RecipeError: The recipe does not list it.
+        """
+        return self._stage(name)
+
+    def inputs(self, name: str) -> dict[str, Artifact]:
+        """The stored artifacts stage ``name`` consumes.
+
+        Raises:
+            UserError: One of them is not in the store yet.
+        """
+        found = {}
+        for dep in self._stage(name).consumes:
+            artifact = self.artifact(dep)
+            if artifact is None:
+                raise UserError(
+                    f"stage '{name}' needs the '{dep}' artifact {self.artifact_hash(dep)}, which "
+                    f"is not in {self.store.root}. Run `gce fit {self.loaded.source}` without "
+                    f"--stage (or with --stage {dep}) first."
+                )
+            found[dep] = artifact
+        return found
 
     def _stage(self, name: str) -> Stage:
         if name not in self._stages:
@@ -198,16 +230,7 @@ class Pipeline:
                 f"[{name}] skipped: artifact {digest} exists ({existing.path}); --force reruns it"
             )
             return StageResult(name, existing, True, None)
-        inputs = {}
-        for dep in stage.consumes:
-            artifact = self.artifact(dep)
-            if artifact is None:
-                raise UserError(
-                    f"stage '{name}' needs the '{dep}' artifact {self.artifact_hash(dep)}, which "
-                    f"is not in {self.store.root}. Run `gce fit {self.loaded.source}` without "
-                    f"--stage (or with --stage {dep}) first."
-                )
-            inputs[dep] = artifact
+        inputs = self.inputs(name)
         stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
         run_dir = self.runs_root / self.loaded.recipe.name / name / f"{stamp}-{digest[:6]}"
         self.loaded.save(run_dir)

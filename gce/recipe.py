@@ -57,10 +57,13 @@ class ComponentSpec:
         """Return the plain recipe node that selects this component."""
         return {"name": self.name, **dataclasses.asdict(self.config)}
 
+    def build_class(self, registry: Registry | None = None) -> type:
+        """The component's class."""
+        return (registry or get_registry()).get(self.group, self.name)
+
     def build(self, registry: Registry | None = None) -> Any:
         """Instantiate the component."""
-        cls = (registry or get_registry()).get(self.group, self.name)
-        return cls(self.config)
+        return self.build_class(registry)(self.config)
 
 
 @dataclasses.dataclass

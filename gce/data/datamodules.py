@@ -394,15 +394,79 @@ class HouseCat6DDataModule(PoseDataModule):
         format: Literal["housecat6d", "nocs"] = "housecat6d"
 
 
+@dataclasses.dataclass
+class SynthGenerateConfig:
+    """How to generate SynthCat when the recipe asks for it (``gce data synth`` options).
+
+    Attributes:
+        scenes: Training scenes.
+        frames_per_scene: Frames per scene.
+        instances_per_category: Training instances per category.
+        heldout_per_category: Held-out instances per category (test scenes only).
+        val_scenes: Validation scenes (new views of training instances).
+        test_scenes: Test scenes (held-out instances).
+        width: Frame width in pixels.
+        height: Frame height in pixels.
+        categories: Categories to build (None: all ten).
+        objects_per_scene: Range of objects per scene.
+        seed: Dataset seed (the same options always give byte-identical files).
+        workers: Parallel worker processes.
+    """
+
+    scenes: int = 8
+    frames_per_scene: int = 8
+    instances_per_category: int = 4
+    heldout_per_category: int = 1
+    val_scenes: int = 1
+    test_scenes: int = 2
+    width: int = 320
+    height: int = 240
+    categories: list[str] | None = None
+    objects_per_scene: tuple[int, int] = (4, 6)
+    seed: int = 0
+    workers: int = 0
+
+
 class SynthCatDataModule(PoseDataModule):
     """SynthCat, the embedded procedural dataset in the HouseCat6D layout (with part maps)."""
 
     @dataclasses.dataclass
     class Config(DataConfig):
-        """SynthCat options (HouseCat6D layout, ``parts`` maps read)."""
+        """SynthCat options (HouseCat6D layout, ``parts`` maps read).
+
+        Attributes:
+            generate: Generate the dataset into ``root`` before the stages run (a complete
+                identical dataset already there is left alone); None: ``root`` must exist.
+        """
 
         root: str = "data/synthcat"
         format: Literal["housecat6d", "nocs"] = "housecat6d"
+        generate: SynthGenerateConfig | None = None
+
+    @classmethod
+    def prepare(cls, config: Config, log: Any = print) -> None:
+        """Generate SynthCat into ``config.root`` when the recipe asks for it."""
+        options = config.generate
+        if options is None:
+            return
+        from gce.data.synthcat import generate
+
+        summary = generate(
+            config.root,
+            scenes=options.scenes,
+            frames_per_scene=options.frames_per_scene,
+            instances_per_category=options.instances_per_category,
+            heldout_per_category=options.heldout_per_category,
+            val_scenes=options.val_scenes,
+            test_scenes=options.test_scenes,
+            size=(options.width, options.height),
+            categories=options.categories,
+            objects_per_scene=tuple(options.objects_per_scene),
+            seed=options.seed,
+            workers=options.workers,
+            progress=True,
+        )
+        log(f"SynthCat (synthetic data) at {summary.root}: {summary.frames} frames")
 
 
 class NOCSDataModule(PoseDataModule):

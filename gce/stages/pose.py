@@ -90,34 +90,43 @@ class PoseStage(Stage):
         """The dataset root."""
         return [Path(self.loaded.recipe.data.config.root)]
 
-    def run(self, context: StageContext) -> dict[str, Any]:
-        """Train, test on one device, write network, results and tables."""
-        from gce.metrics.tables import rich_table, write_tables
-        from gce.models.losses import PoseLoss
-        from gce.tasks.pose import PoseTask
-        from gce.tasks.trainer import build_trainer
-
-        recipe, registry, pose = self.loaded.recipe, self.loaded.registry, self._pose
+    def build(self, inputs: dict[str, Any]) -> tuple[Any, Any]:
+        """The DataModule and the network, its prior bound to the shape artifacts."""
+        recipe, registry = self.loaded.recipe, self.loaded.registry
         datamodule = recipe.data.build(registry)
-        network = build_network(pose, len(datamodule.reader.categories), registry)
+        network = build_network(self._pose, len(datamodule.reader.categories), registry)
         if self.consumes:
             from gce.shape_bank import load_shape_bank
 
-            network.prior.bind(load_shape_bank(context.inputs, network.fusion.prototype_tokens))
-        context.log(describe_encoders(network))
-        datamodule.setup("fit")
-        batches = len(datamodule.train_dataloader())
-        steps = pose.steps_per_epoch or batches
-        results_dir = context.artifact_dir / RESULTS_DIR
-        task = PoseTask(
+            network.prior.bind(load_shape_bank(inputs, network.fusion.prototype_tokens))
+        return datamodule, network
+
+    def task(self, network: Any, total_steps: int = 1, results_dir: Path | None = None) -> Any:
+        """The LightningModule around ``network``."""
+        from gce.models.losses import PoseLoss
+        from gce.tasks.pose import PoseTask
+
+        evaluation = self.loaded.recipe.evaluation
+        return PoseTask(
             network,
-            PoseLoss(pose.loss),
-            pose.optimizer,
-            recipe.evaluation.protocol,
-            "legacy" if recipe.evaluation.iou == "both" else recipe.evaluation.iou,
-            total_steps=steps * pose.epochs,
+            PoseLoss(self._pose.loss),
+            self._pose.optimizer,
+            evaluation.protocol,
+            "legacy" if evaluation.iou == "both" else evaluation.iou,
+            total_steps=total_steps,
             results_dir=results_dir,
         )
+
+    def run(self, context: StageContext) -> dict[str, Any]:
+        """Train, test on one device, write network, results and tables."""
+        from gce.tasks.trainer import build_trainer
+
+        pose = self._pose
+        datamodule, network = self.build(context.inputs)
+        context.log(describe_encoders(network))
+        datamodule.setup("fit")
+        steps = pose.steps_per_epoch or len(datamodule.train_dataloader())
+        task = self.task(network, steps * pose.epochs, context.artifact_dir / RESULTS_DIR)
         extra = {"limit_train_batches": pose.steps_per_epoch} if pose.steps_per_epoch else {}
         trainer = build_trainer(
             self.loaded,
@@ -129,31 +138,55 @@ class PoseStage(Stage):
             **extra,
         )
         trainer.fit(task, datamodule=datamodule)
+        torch.save(network.state_dict(), context.artifact_dir / NETWORK_FILE)
+        last = context.run_dir / "checkpoints" / "last.ckpt"
+        if last.is_file():
+            shutil.copy2(last, context.artifact_dir / "last.ckpt")
+        metrics = self.test(
+            task, datamodule, context.artifact_dir, context.run_dir / "test", context.log
+        )
+        return {"test": metrics, "train_steps": steps * pose.epochs}
+
+    def test(
+        self, task: Any, datamodule: Any, out_dir: Path, run_dir: Path, log: Any = print
+    ) -> dict[str, float]:
+        """Test on one device; write result pickles and the tables of every IoU variant.
+
+        The tables are computed from the written result files, so ``gce evaluate`` on
+        ``out_dir/results`` prints exactly the same numbers.
+        """
+        from rich.console import Console
+
+        from gce.metrics.curves import plot_curves
+        from gce.metrics.evaluate import evaluate_path
+        from gce.metrics.tables import rich_table, write_tables
+        from gce.tasks.trainer import build_trainer
+
+        task.results_dir = out_dir / RESULTS_DIR
         tester = build_trainer(
             self.loaded,
             self.name,
-            context.run_dir / "test",
-            context.run_name,
-            pose.epochs,
+            run_dir,
+            "test",
+            1,
             devices=1,
             strategy="auto",
             num_nodes=1,
             checkpoints=False,
         )
         tester.test(task, datamodule=datamodule, verbose=False)
-        torch.save(network.state_dict(), context.artifact_dir / NETWORK_FILE)
-        result = task.last_test_result
-        write_tables(result, context.artifact_dir)
-        from rich.console import Console
-
-        Console(stderr=True).print(rich_table(result))
-        (context.artifact_dir / "test_metrics.json").write_text(
-            json.dumps(task.last_test_metrics, indent=2)
-        )
-        last = context.run_dir / "checkpoints" / "last.ckpt"
-        if last.is_file():
-            shutil.copy2(last, context.artifact_dir / "last.ckpt")
-        return {"test": task.last_test_metrics, "train_steps": steps * pose.epochs}
+        evaluation = self.loaded.recipe.evaluation
+        variant = None if evaluation.iou == "both" else evaluation.iou
+        console = Console(stderr=True)
+        for index, result in enumerate(
+            evaluate_path(task.results_dir, evaluation.protocol, iou=variant, curves=True)
+        ):
+            suffix = "" if index == 0 else f"-{result.iou}"
+            write_tables(result, out_dir, suffix=suffix)
+            plot_curves(result, out_dir, suffix=suffix)
+            console.print(rich_table(result))
+        (out_dir / "test_metrics.json").write_text(json.dumps(task.last_test_metrics, indent=2))
+        return task.last_test_metrics
 
 
 def describe_encoders(network: Any) -> str:

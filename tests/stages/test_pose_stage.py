@@ -87,3 +87,24 @@ def test_fit_trains_tests_and_writes_result_files(
 
     assert main(["fit", str(recipe)]) == 0
     assert "skipped" in capsys.readouterr().err
+
+
+def test_gce_test_and_validate_reload_the_trained_network(
+    recipe: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["test", str(recipe)]) == 2  # nothing trained yet
+    assert "Run `gce fit" in capsys.readouterr().err
+    assert main(["fit", str(recipe)]) == 0
+    (artifact,) = [
+        p
+        for p in (tmp_path / "runs" / "artifacts" / "pose").iterdir()
+        if not p.name.startswith(".")
+    ]
+    out = tmp_path / "retest"
+    assert main(["test", str(recipe), "--out", str(out)]) == 0
+    assert (
+        json.loads((out / "metrics.json").read_text())["ap"]
+        == json.loads((artifact / "metrics.json").read_text())["ap"]
+    )
+    assert main(["validate", str(recipe), "--out", str(tmp_path / "val")]) == 0
+    assert "val/5deg2cm" in capsys.readouterr().out

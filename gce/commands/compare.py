@@ -1,0 +1,42 @@
+"""``gce compare RUNS... | SWEEP_DIR [--out DIR] [--metrics 5deg2cm,10deg5cm,...]`` (issue 8 §2).
+
+Prints one table of the runs' test metrics, per category and mean ± std over seeds
+(:mod:`gce.compare`), and with ``--out`` writes it as Markdown and CSV. It reads only the run
+and artifact files, so the result does not depend on the wandb mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from rich.console import Console
+
+from gce.compare import compare, find_runs, rich_tables, write_comparison
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the verb's arguments."""
+    parser.add_argument(
+        "runs",
+        nargs="+",
+        help="pose artifact dirs, run dirs, a sweep dir (<runs>/sweeps/NAME) or a folder to search",
+    )
+    parser.add_argument("--out", help="write compare.md, compare.csv, compare_runs.csv here")
+    parser.add_argument(
+        "--metrics",
+        help="comma-separated columns (default: IoU25,IoU50,IoU75,5deg2cm,5deg5cm,10deg2cm,"
+        "10deg5cm where present)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Collect the runs, aggregate over seeds, print and write the table."""
+    metrics = [m for m in args.metrics.split(",") if m] if args.metrics else None
+    comparison = compare(find_runs(args.runs), metrics)
+    console = Console(highlight=False)
+    for table in rich_tables(comparison):
+        console.print(table)
+    if args.out:
+        for path in write_comparison(comparison, args.out):
+            Console(stderr=True, highlight=False).print(f"wrote {path}")
+    return 0

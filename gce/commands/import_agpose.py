@@ -1,0 +1,58 @@
+"""``gce import-agpose CKPT --dataset housecat6d|real275 --out model.pt`` (issue 7 §3).
+
+Converts an official AG-Pose checkpoint (``log/<config>/ckpt/epoch_<N>.pt``) into gce's
+AG-Pose-compatible ``none``-prior network and writes a ``gce-agpose-import`` file (format in
+:mod:`gce.agpose_import`): the pose section that rebuilds the network plus its state dict,
+readable with ``torch.load(weights_only=True)`` or :func:`gce.agpose_import.load_import`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gce.errors import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the verb's arguments."""
+    from gce.agpose_import import AGPOSE_DATASETS
+
+    parser.add_argument("checkpoint", type=Path, help="AG-Pose epoch_<N>.pt (a state dict)")
+    parser.add_argument(
+        "--dataset",
+        required=True,
+        choices=sorted(AGPOSE_DATASETS),
+        help="the config it was trained with: housecat6d (10 classes) or real275 "
+        "(AG-Pose's CAMERA+REAL config, 6 classes)",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="the file to write (model.pt)")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Import, write ``--out``, print what was consumed; 0 on success."""
+    from gce.agpose_import import import_agpose, save_import
+
+    out: Path = args.out
+    if out.exists() and not args.force:
+        raise UserError(f"{out} exists; pass --force to overwrite it or choose another --out")
+    if out.exists() and out.is_dir():
+        raise UserError(f"--out {out} is a directory; name a file such as {out / 'model.pt'}")
+    network, section = import_agpose(args.checkpoint, args.dataset)
+    report = network.import_report
+    save_import(network, section, args.dataset, str(args.checkpoint), out)
+    dropped = f", dropped {', '.join(report.keys_dropped)}" if report.keys_dropped else ""
+    counters = (
+        f", {len(report.counters_missing)} missing num_batches_tracked kept at 0"
+        if report.counters_missing
+        else ""
+    )
+    sys.stdout.write(
+        f"imported {args.checkpoint} ({args.dataset}): {report.keys_consumed} AG-Pose tensors "
+        f"consumed{dropped}{counters}; {report.parameters:,} parameters "
+        f"({report.trainable_parameters:,} trainable, frozen DINOv2 ViT-S/14 excluded)\n"
+        f"wrote {out}\n"
+    )
+    return 0

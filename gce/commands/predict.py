@@ -1,0 +1,244 @@
+"""``gce predict``: poses and overlays for your own RGB-D frames (issue 8 §3).
+
+``gce predict --model model.pt --rgb a.png --depth a.png --intrinsics K.txt (--mask m.png
+--category cup | --instances inst.png --labels 1:cup,2:bottle) [--depth-scale 1000] --out DIR``.
+
+One frame (files) or a folder of frames (``--rgb DIR --depth DIR --mask|--instances DIR``,
+matched by file stem; one ``--intrinsics`` file for all). Writes ``poses.json`` and
+``overlay.png`` into ``--out`` (a folder per frame stem in folder mode).
+
+Input conventions: depth is a 16-bit PNG in units of ``1/--depth-scale`` metres (millimetres by
+default; NOCS' 3-channel encoding is read too) or a ``.npy`` of float metres; a binary mask is
+any non-zero pixel; an instance PNG holds the id in its only channel, or in the red channel of
+a colour PNG (the HouseCat6D / SynthCat convention). The intrinsics file holds a 3×3 matrix or
+the four numbers ``fx fy cx cy``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from gce.errors import UserError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy", ".tif", ".tiff")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the verb's arguments."""
+    parser.add_argument("--model", required=True, help="model file written by `gce export`")
+    parser.add_argument("--rgb", required=True, help="colour image, or a folder of them")
+    parser.add_argument("--depth", required=True, help="depth image (or folder), same size")
+    parser.add_argument(
+        "--intrinsics", required=True, help="text file: a 3×3 camera matrix or 'fx fy cx cy'"
+    )
+    masks = parser.add_mutually_exclusive_group(required=True)
+    masks.add_argument("--mask", help="binary mask of one object (or a folder of them)")
+    masks.add_argument("--instances", help="instance-id mask (or a folder of them)")
+    parser.add_argument("--category", help="with --mask: the object's category")
+    parser.add_argument("--labels", help="with --instances: id:category pairs, e.g. 1:cup,2:bottle")
+    parser.add_argument(
+        "--depth-scale",
+        type=float,
+        default=1000.0,
+        help="depth units per metre of integer depth images (default 1000: millimetres)",
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--dinov2-weights", help="local DINOv2 weights file the model references")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the point choice")
+
+
+def read_intrinsics(path: str | Path) -> np.ndarray:
+    """Read a 3×3 matrix or ``fx fy cx cy`` from a text file as a 3×3 ``K``.
+
+    Raises:
+        UserError: The file is missing or does not hold 9 or 4 numbers.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise UserError(f"{path}: cannot read the intrinsics file ({error}).") from None
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise UserError(
+            f"{path}: the intrinsics file must hold numbers only: a 3×3 matrix (9 numbers) or "
+            "'fx fy cx cy' (4 numbers)."
+        ) from None
+    if len(values) == 4:
+        fx, fy, cx, cy = values
+        k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif len(values) == 9:
+        k = np.array(values).reshape(3, 3)
+    else:
+        raise UserError(
+            f"{path}: found {len(values)} numbers; expected a 3×3 matrix (9 numbers) or "
+            "'fx fy cx cy' (4 numbers)."
+        )
+    if not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise UserError(f"{path}: fx and fy must be positive finite numbers, got K = {k.tolist()}.")
+    return k
+
+
+def parse_labels(text: str | None) -> dict[int, str]:
+    """Parse ``1:cup,2:bottle`` into ``{1: "cup", 2: "bottle"}``.
+
+    Raises:
+        UserError: Missing or malformed.
+    """
+    if not text:
+        raise UserError("--instances needs --labels ID:CATEGORY[,ID:CATEGORY...], e.g. 1:cup.")
+    labels = {}
+    for item in text.split(","):
+        key, sep, name = item.strip().partition(":")
+        if not sep or not key.strip().isdigit() or not name.strip():
+            raise UserError(f"--labels: {item!r} is not ID:CATEGORY (e.g. 1:cup,2:bottle).")
+        labels[int(key)] = name.strip()
+    return labels
+
+
+def _read(path: Path, flags: int) -> np.ndarray:
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise UserError(f"{path}: cannot read the image (missing, truncated or not an image).")
+    return image
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """Integer depth (16-bit PNG, NOCS encoding) or float metres (``.npy``)."""
+    if path.suffix == ".npy":
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise UserError(f"{path}: cannot read the depth array ({error}).") from None
+    from gce.data.records import read_depth_mm
+
+    return read_depth_mm(path)
+
+
+def read_binary_mask(path: Path) -> np.ndarray:
+    """Non-zero pixels of a mask image."""
+    image = _read(path, cv2.IMREAD_UNCHANGED)
+    return (image.reshape(*image.shape[:2], -1) > 0).any(axis=-1)
+
+
+def read_instances(path: Path) -> np.ndarray:
+    """The id map: the only channel, or the red channel of a colour image."""
+    image = _read(path, cv2.IMREAD_UNCHANGED)
+    return (image[:, :, 2] if image.ndim == 3 else image).astype(np.int64)
+
+
+def _frames(args: argparse.Namespace) -> list[tuple[str, Path, Path, Path]]:
+    rgb, depth = Path(args.rgb), Path(args.depth)
+    mask = Path(args.mask or args.instances)
+    if not rgb.is_dir():
+        return [(rgb.stem, rgb, depth, mask)]
+    if not depth.is_dir() or not mask.is_dir():
+        raise UserError(
+            f"--rgb {rgb} is a folder, so --depth and --{'mask' if args.mask else 'instances'} "
+            "must be folders too (frames are matched by file stem)."
+        )
+
+    def by_stem(folder: Path) -> dict[str, Path]:
+        return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+
+    rgbs, depths, masks = by_stem(rgb), by_stem(depth), by_stem(mask)
+    if not rgbs:
+        raise UserError(f"{rgb}: no image in this folder.")
+    frames = []
+    for stem, path in rgbs.items():
+        for what, found in (("depth", depths), ("mask", masks)):
+            if stem not in found:
+                raise UserError(f"{path}: no {what} image named {stem}.* in the {what} folder.")
+        frames.append((stem, path, depths[stem], masks[stem]))
+    return frames
+
+
+def _check_size(shape: tuple[int, int], rgb: Path, other: Path, image: np.ndarray) -> None:
+    if image.shape[:2] != shape:
+        raise UserError(
+            f"{other}: the image is {image.shape[:2][::-1]} (w, h) but the colour image {rgb} is "
+            f"{shape[::-1]}; they must be registered frames of the same size."
+        )
+
+
+def _as_json(prediction: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "instance": prediction["instance"],
+        "category": prediction["category"],
+        "R": np.asarray(prediction["R"]).tolist(),
+        "t": np.asarray(prediction["t"]).tolist(),
+        "size": np.asarray(prediction["size"]).tolist(),
+        "score": prediction["score"],
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """Predict every frame; write ``poses.json`` and ``overlay.png`` per frame."""
+    from gce.data.records import read_rgb
+    from gce.predict import load_model
+    from gce.viz import draw_prediction_overlay
+
+    if args.mask and not args.category:
+        raise UserError("--mask needs --category CATEGORY (the masked object's class).")
+    if args.instances and args.category:
+        raise UserError("--category goes with --mask; with --instances use --labels.")
+    labels = parse_labels(args.labels) if args.instances else None
+    K = read_intrinsics(args.intrinsics)
+    frames = _frames(args)
+    model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
+    names = [args.category] if args.mask else list(labels.values())
+    for name in names:
+        model.category_id(name, "--category" if args.mask else "--labels")
+    out = Path(args.out)
+    single = not Path(args.rgb).is_dir()
+    for stem, rgb_path, depth_path, mask_path in frames:
+        rgb = read_rgb(rgb_path)
+        depth = read_depth(depth_path)
+        shape = rgb.shape[:2]
+        _check_size(shape, rgb_path, depth_path, depth)
+        if args.mask:
+            mask = read_binary_mask(mask_path)
+            _check_size(shape, rgb_path, mask_path, mask)
+            masks, categories = [mask], [args.category]
+        else:
+            masks = read_instances(mask_path)
+            _check_size(shape, rgb_path, mask_path, masks)
+            present = [i for i in labels if (masks == i).any()]
+            if not present:
+                raise UserError(
+                    f"{mask_path}: none of the labelled ids {sorted(labels)} occurs in the "
+                    f"instance mask (ids found: {sorted(set(np.unique(masks).tolist()) - {0})})."
+                )
+            categories = {i: labels[i] for i in present}
+        predictions = model.predict(
+            rgb,
+            depth,
+            K,
+            masks,
+            categories,
+            depth_scale=args.depth_scale,
+            seed=args.seed,
+            name=str(mask_path if args.mask else rgb_path),
+        )
+        target = out if single else out / stem
+        target.mkdir(parents=True, exist_ok=True)
+        record = {
+            "frame": stem,
+            "rgb": str(rgb_path),
+            "intrinsics": K.tolist(),
+            "objects": [_as_json(p) for p in predictions],
+        }
+        (target / "poses.json").write_text(json.dumps(record, indent=2))
+        overlay = draw_prediction_overlay(rgb, K, [], predictions)
+        cv2.imwrite(str(target / "overlay.png"), overlay[:, :, ::-1])
+        sys.stderr.write(f"{stem}: {len(predictions)} object(s) -> {target / 'poses.json'}\n")
+    return 0

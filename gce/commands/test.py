@@ -1,0 +1,86 @@
+"""``gce test`` / ``gce validate RECIPE [key=value ...] [--out DIR]``: evaluate a trained pose stage.
+
+Finds the recipe's pose artifact in the store (train it with ``gce fit`` first), rebuilds the
+network from the recipe, loads its weights and runs the test split (writing standard result
+pickles and the metric tables) or the validation split, on one device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from pathlib import Path
+
+from rich.console import Console
+
+from gce.errors import UserError
+from gce.pipeline import Pipeline
+from gce.recipe import load_recipe
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the verb's arguments."""
+    parser.add_argument("recipe", help="the recipe the pose stage was trained with")
+    parser.add_argument("overrides", nargs="*", help="dotted key=value overrides")
+    parser.add_argument("--out", help="output folder (default: runs/<recipe>/test/<time>)")
+
+
+def _load(args: argparse.Namespace):
+    import torch
+
+    loaded = load_recipe(args.recipe, args.overrides)
+    pipeline = Pipeline(loaded)
+    stage = pipeline.stage("pose")
+    artifact = pipeline.artifact("pose")
+    if artifact is None:
+        raise UserError(
+            f"no trained pose stage for {args.recipe} with these overrides (artifact "
+            f"{pipeline.artifact_hash('pose')} is not in {pipeline.store.root}). Run "
+            f"`gce fit {args.recipe} {' '.join(args.overrides)}` first."
+        )
+    datamodule, network = stage.build(pipeline.inputs("pose"))
+    state = torch.load(artifact.path / "network.pt", map_location="cpu", weights_only=True)
+    network.load_state_dict(state)
+    return loaded, stage, datamodule, network
+
+
+def _out_dir(loaded, args: argparse.Namespace, verb: str) -> Path:
+    if args.out:
+        return Path(args.out)
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return Path(loaded.recipe.paths.runs) / loaded.recipe.name / verb / stamp
+
+
+def run(args: argparse.Namespace) -> int:
+    """Test the trained pose network; write results and tables."""
+    loaded, stage, datamodule, network = _load(args)
+    out = _out_dir(loaded, args, "test")
+    loaded.save(out)
+    stage.test(stage.task(network), datamodule, out, out / "logs")
+    Console(stderr=True).print(f"results and tables in {out}")
+    return 0
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    """Run the validation split and print its protocol metrics."""
+    from gce.tasks.trainer import build_trainer
+
+    loaded, stage, datamodule, network = _load(args)
+    out = _out_dir(loaded, args, "validate")
+    loaded.save(out)
+    trainer = build_trainer(
+        loaded,
+        "pose",
+        out,
+        "validate",
+        1,
+        devices=1,
+        strategy="auto",
+        num_nodes=1,
+        checkpoints=False,
+    )
+    metrics = trainer.validate(stage.task(network), datamodule=datamodule, verbose=False)
+    console = Console()
+    for name, value in sorted((metrics[0] if metrics else {}).items()):
+        console.print(f"{name:<20} {value:8.2f}")
+    return 0
