@@ -18,7 +18,7 @@ from typing import Any, Literal
 from gce.models.gce_pose import NetworkConfig
 from gce.models.losses import PoseLoss
 from gce.schema import component_field
-from gce.stage_configs import ShapeStage1Config
+from gce.stage_configs import PrototypesConfig, ShapeStage1Config, ShapeStage2Config
 
 STAGE_NAMES = ("shape_stage1", "prototypes", "shape_stage2", "pose")
 """The pipeline's stages, in the order they must run."""
@@ -196,8 +196,8 @@ class Recipe:
     data: Any = component_field("gce.datasets", None)
     evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
     shape_stage1: ShapeStage1Config | None = None
-    prototypes: dict[str, Any] | None = None
-    shape_stage2: dict[str, Any] | None = None
+    prototypes: PrototypesConfig | None = None
+    shape_stage2: ShapeStage2Config | None = None
     pose: PoseConfig | None = None
 
     def __post_init__(self) -> None:

@@ -8,7 +8,9 @@ sections against them.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, ClassVar, Literal
+
+from gce.schema import component_field
 
 
 @dataclasses.dataclass
@@ -79,3 +81,110 @@ class ShapeStage1Config:
     cloud_points: int | None = None
     dense_points: int = 10000
     batch_size: int = 128
+
+
+@dataclasses.dataclass
+class ShapeStage2Config:
+    """The ``shape_stage2`` recipe section: the shape-code regressor (paper §3.2, eq. 6-7).
+
+    Stage 2 freezes stage 1's prototypes c^k and bases V^k and trains, per category, a
+    PointNet++ encoder shared by a shape-code head D^k and a scale head S^k on the observed
+    partial cloud (centred, metres, camera orientation), with
+    ``L = λ_CD·CD(U, X) + λ_para·(λ1·|a − ā| + λ2·|s − s̄|)`` (paper appendix; ssr-spec §5.4).
+
+    Attributes:
+        encoder: Point-encoder node (``gce.encoders``; paper: ``pointnet2_msg``) on the
+            observed cloud; its radii are in metres.
+        shared_encoder: One encoder for every category (an option) instead of one per
+            category (the paper). The heads are per category either way.
+        head_hidden: Hidden widths of each head after the max-pooled encoder feature
+            (ssr-spec §5.4: Loiseau's 256, 128).
+        lambda_cd: λ_CD (paper: 1.0).
+        lambda_para: λ_para (paper: 0.1).
+        lambda_code: λ1, weight of |a − ā| (paper: 1.0).
+        lambda_scale: λ2, weight of |s − s̄| (paper: 0.1).
+        l1_reduction: Reduction of the L1 terms over their dimensions: ``mean`` (ssr-spec
+            §5.4's suggestion) or ``sum`` (eq. 6 read literally); always the mean over the batch.
+        lr: Adam learning rate (paper: 1e-3).
+        epochs: Training epochs (paper: 30).
+        batch_size: Samples per training batch (capped at the number of training images).
+        num_points: Observed points per sample (None: the data node's ``num_points``).
+        augment_p: Probability of the training rotation (paper: 0.5).
+        augment_rotation_deg: Half-range of each Euler angle of that rotation (paper: 20°).
+        seed: The stage's seed (sampling, augmentation, initialisation).
+    """
+
+    encoder: Any = component_field("gce.encoders", {"name": "pointnet2_msg"})
+    shared_encoder: bool = False
+    head_hidden: tuple[int, ...] = (256, 128)
+    lambda_cd: float = 1.0
+    lambda_para: float = 0.1
+    lambda_code: float = 1.0
+    lambda_scale: float = 0.1
+    l1_reduction: Literal["mean", "sum"] = "mean"
+    lr: float = 1e-3
+    epochs: int = 30
+    batch_size: int = 32
+    num_points: int | None = None
+    augment_p: float = 0.5
+    augment_rotation_deg: float = 20.0
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class PrototypesConfig:
+    """The ``prototypes`` recipe section: semantic prototypes c_sem (paper §3.2, appendix).
+
+    Every training CAD model, normalised to unit box diagonal (the stage-1 NOCS frame), is
+    rendered from 8 cube-corner cameras; the frozen image encoder's tokens are lifted to the
+    exact ray hits, averaged over the ``knn`` nearest lifted points of each point of the
+    instance's stage-1 reconstruction, then over the category's instances (ssr-spec §6).
+
+    Attributes:
+        seed: The stage's seed (the computation itself is deterministic).
+        image_encoder: Image encoder node (``gce.encoders``); ``None`` = the pose section's
+            ``image_encoder`` (ssr-spec §6.4: the same encoder as the observation branch).
+        token_type: Token type the prototype is built from; ``None`` = the pose fusion's
+            declared ``prototype_tokens`` (``gce_key`` -> ``key``, ``gce_value`` -> ``value``),
+            or ``key`` (the paper's choice) for a fusion that declares none.
+        image_size: Square render side in pixels, a multiple of the encoder's patch size
+            (paper appendix: 224).
+        fov_degrees: Field of view of the perspective cameras.
+        camera_distance: ρ, camera distance from the origin in units of the box diagonal.
+        light_position: Point light position in the normalised object frame; ``None`` puts
+            it at each camera centre (a headlight).
+        ambient: Ambient shading weight (PyTorch3D default 0.5).
+        diffuse: Lambertian weight (0.3).
+        specular: Blinn-Phong weight (0.2).
+        albedo: ``untextured`` (uniform grey, the paper: "each object instance without
+            texture"), ``parts`` (a fixed colour per part id, from the mesh's ``.parts.npy``)
+            or ``texture`` (the mesh's own face / vertex colours).
+        background: RGB (0..255) of pixels no ray hits.
+        knn: k, lifted features averaged onto each reconstruction point (paper: 200).
+        normalise: ℓ2-normalise features per point ``before`` or ``after`` the instance
+            average, or ``none`` (the paper: plain means).
+        device: Torch device the encoder runs on (not part of the artifact hash).
+        views_per_batch: Renders per encoder batch (memory only; not hashed).
+        visualise: Write the PCA colour PLY / PNG per category into ``viz/`` (not hashed).
+    """
+
+    seed: int = 0
+    image_encoder: Any = component_field("gce.encoders", None)
+    token_type: str | None = None
+    image_size: int = 224
+    fov_degrees: float = 50.0
+    camera_distance: float = 1.5
+    light_position: tuple[float, ...] | None = None
+    ambient: float = 0.5
+    diffuse: float = 0.3
+    specular: float = 0.2
+    albedo: Literal["untextured", "parts", "texture"] = "untextured"
+    background: tuple[int, ...] = (255, 255, 255)
+    knn: int = 200
+    normalise: Literal["none", "before", "after"] = "none"
+    device: str = "cpu"
+    views_per_batch: int = 8
+    visualise: bool = True
+
+    UNHASHED: ClassVar[tuple[str, ...]] = ("device", "views_per_batch", "visualise")
+    """Fields that do not change c_sem (left out of the artifact hash)."""

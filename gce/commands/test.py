@@ -1,4 +1,4 @@
-"""``gce test`` / ``gce validate RECIPE [key=value ...] [--out DIR]``: evaluate a trained pose stage.
+"""``gce test`` and ``gce validate RECIPE [key=value ...] [--out DIR]``: evaluate a pose stage.
 
 Finds the recipe's pose artifact in the store (train it with ``gce fit`` first), rebuilds the
 network from the recipe, loads its weights and runs the test split (writing standard result

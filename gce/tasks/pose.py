@@ -205,6 +205,7 @@ class PoseTask(pl.LightningModule):
         if self.trainer.sanity_checking:
             self._records.pop("val", None)
             return
+        self.log_validation_images()
         results = self._result_dicts("val", "val")
         if not results:
             return
@@ -212,6 +213,34 @@ class PoseTask(pl.LightningModule):
         metrics = self.val_metric.compute()
         self.val_metric.reset()
         self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, rank_zero_only=True)
+
+    # ------------------------------------------- validation figures (gce.viz, issue 7 §3)
+    validation_image_frames: int = 2
+    """Validation frames drawn at every validation epoch end (0: none)."""
+
+    def log_validation_images(self) -> None:
+        """Predicted (red) vs GT (green) boxes and keypoint NOCS errors of the first val frames.
+
+        Rank zero only. PNGs go to ``<log dir>/images/epoch_XXXX/``; loggers with a
+        ``log_image`` method (wandb) get them too. Drawing lives in :mod:`gce.viz`.
+        """
+        datamodule = getattr(self.trainer, "datamodule", None)
+        dataset = getattr(datamodule, "datasets", {}).get("val")
+        if not self.validation_image_frames or dataset is None or not self.trainer.is_global_zero:
+            return
+        from gce.viz import save_and_log_images, validation_images
+
+        def prepare(batch: dict[str, Any]) -> dict[str, Any]:
+            batch = self.transfer_batch_to_device(batch, self.device, 0)
+            return datamodule.on_after_batch_transfer(batch, 0)
+
+        epoch = self.current_epoch
+        images = validation_images(
+            self.predict_batch, dataset, self.validation_image_frames, epoch, prepare
+        )
+        root = Path(self.trainer.log_dir or self.trainer.default_root_dir)
+        folder = root / "images" / f"epoch_{epoch:04d}"
+        save_and_log_images(images, folder, self.loggers, self.global_step)
 
     def on_test_epoch_end(self) -> None:
         """Score the test split, keep the table, write result pickles."""
