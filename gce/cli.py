@@ -89,9 +89,9 @@ def _overview() -> str:
         "verbs:",
     ]
     for name, verb in sorted(VERBS.items()):
-        lines.append(f"  {name:<12} {verb.help}")
+        lines.append(f"  {name:<14} {verb.help}")
     for name, (text, subverbs) in sorted(SUBVERBS.items()):
-        lines.append(f"  {name:<12} {text}: {', '.join(subverbs)}")
+        lines.append(f"  {name:<14} {text}: {', '.join(subverbs)}")
     lines += ["", "`gce <verb> --help` describes a verb's arguments."]
     return "\n".join(lines) + "\n"
 
