@@ -101,7 +101,7 @@ def _run_verb(prog: str, verb: Verb, argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog=prog, description=verb.help)
     parser.add_argument("--debug", action="store_true", help="show tracebacks of user errors")
     getattr(module, verb.add)(parser)
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # options may follow the key=value overrides
     return int(getattr(module, verb.run)(args) or 0)
 
 

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(loaded.to_yaml())
         return 0
-    console = Console(stderr=True, highlight=False)
+    console = Console(stderr=True, highlight=False, markup=False)
     results = Pipeline(loaded, log=console.print).run(args.stage, args.force)
     for result in results:
         state = "reused" if result.skipped else "trained"

@@ -37,7 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--name", help="sweep name (default: recipe name + grid hash); folder <runs>/sweeps/NAME"
     )
     parser.add_argument(
-        "--dry-run", action="store_true", help="validate and list the points; launch nothing"
+        "--dry-run",
+        action="store_true",
+        help="validate every point and list them with their recorded status; run nothing",
     )
 
 
@@ -46,13 +48,16 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True, highlight=False)
     seed_keys = args.seed_keys.split(",") if args.seed_keys else None
     sweep = Sweep(
-        args.recipe, args.grid, parse_seeds(args.seeds), args.name, seed_keys, console.print
+        args.recipe,
+        args.grid,
+        parse_seeds(args.seeds),
+        args.name,
+        seed_keys,
+        lambda line: console.print(line, markup=False),
     )
     if args.dry_run:
-        for point in sweep.points:
-            done = sweep.is_done(point)
-            sweep.entry(point)["status"] = "done" if done else sweep.entry(point)["status"]
         console.print(summary(sweep))
+        console.print(f"{len(sweep.points)} points validate; statuses are as last recorded.")
         return 0
     try:
         failed = sweep.run(jobs=args.jobs)
@@ -83,8 +88,10 @@ def summary(sweep: Sweep) -> Table:
         status = entry["status"]
         artifact = entry.get("artifacts", {}).get(sweep.final_stage, {}).get("hash", "")
         wall = entry.get("wall_s")
+        grid = [o for o in point.overrides if o.partition("=")[0] not in sweep.seed_keys]
+        seed = [] if point.seed is None else [f"seed={point.seed}"]
         table.add_row(
-            " ".join(point.overrides) or "base",
+            " ".join([*grid, *seed]) or "base",
             f"[{colours.get(status, 'white')}]{status}[/]",
             "" if entry.get("returncode") is None else str(entry["returncode"]),
             "" if wall is None else f"{wall:.1f}",
