@@ -201,10 +201,16 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     single = not Path(args.rgb).is_dir()
     for stem, rgb_path, depth_path, mask_path in frames:
+        absent: list[int] = []
         rgb = read_rgb(rgb_path)
         depth = read_depth(depth_path)
         shape = rgb.shape[:2]
         _check_size(shape, rgb_path, depth_path, depth)
+        if not (np.nan_to_num(depth) > 0).any():
+            raise UserError(
+                f"{depth_path}: every depth value is zero; this frame has no depth to lift the "
+                "objects into 3D (a 16-bit PNG in millimetres, or set --depth-scale)."
+            )
         if args.mask:
             mask = read_binary_mask(mask_path)
             _check_size(shape, rgb_path, mask_path, mask)
@@ -219,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
                     f"instance mask (ids found: {sorted(set(np.unique(masks).tolist()) - {0})})."
                 )
             categories = {i: labels[i] for i in present}
+            absent = [i for i in labels if i not in present]
         predictions = model.predict(
             rgb,
             depth,
@@ -240,5 +247,6 @@ def run(args: argparse.Namespace) -> int:
         (target / "poses.json").write_text(json.dumps(record, indent=2))
         overlay = draw_prediction_overlay(rgb, K, [], predictions)
         cv2.imwrite(str(target / "overlay.png"), overlay[:, :, ::-1])
-        sys.stderr.write(f"{stem}: {len(predictions)} object(s) -> {target / 'poses.json'}\n")
+        note = f" (labelled ids not in this frame: {absent})" if absent else ""
+        sys.stderr.write(f"{stem}: {len(predictions)} object(s) -> {target / 'poses.json'}{note}\n")
     return 0
