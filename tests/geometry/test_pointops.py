@@ -1,0 +1,247 @@
+"""Point ops against simple loops transcribing the pointnet2 kernels (agpose-spec §5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gce.geometry import pointops as P
+
+F32 = np.float32
+
+
+def _sq(a: np.ndarray, b: np.ndarray) -> np.float32:
+    """The kernels' float32 formula ``(dx*dx + dy*dy) + dz*dz``."""
+    dx, dy, dz = F32(a[0]) - F32(b[0]), F32(a[1]) - F32(b[1]), F32(a[2]) - F32(b[2])
+    return F32(F32(F32(dx * dx) + F32(dy * dy)) + F32(dz * dz))
+
+
+def ref_fps(points: np.ndarray, npoint: int, start: int = 0, exclude: bool = False) -> list[int]:
+    n = len(points)
+    temp = [F32(1e10)] * n
+    old, picks = start, [start]
+    for _ in range(1, npoint):
+        best, besti = -1.0, 0
+        for k in range(n):
+            x = points[k]
+            mag = F32(F32(F32(x[0] * x[0]) + F32(x[1] * x[1])) + F32(x[2] * x[2]))
+            if exclude and float(mag) <= 1e-3:
+                continue
+            d2 = min(_sq(x, points[old]), temp[k])
+            temp[k] = d2
+            if d2 > best:
+                best, besti = d2, k
+        old = besti
+        picks.append(old)
+    return picks
+
+
+def ref_ball_query(points: np.ndarray, centres: np.ndarray, radius: float, nsample: int):
+    r2 = F32(F32(radius) * F32(radius))
+    out = []
+    for c in centres:
+        idx, cnt = [0] * nsample, 0
+        for k in range(len(points)):
+            if cnt == nsample:
+                break
+            if _sq(c, points[k]) < r2:
+                if cnt == 0:
+                    idx = [k] * nsample
+                idx[cnt] = k
+                cnt += 1
+        out.append(idx)
+    return out
+
+
+def ref_three_nn(unknown: np.ndarray, known: np.ndarray):
+    dists, idxs = [], []
+    for u in unknown:
+        best = [math.inf] * 3
+        besti = [0] * 3
+        for k in range(len(known)):
+            d = float(_sq(u, known[k]))
+            if d < best[0]:
+                best, besti = [d, best[0], best[1]], [k, besti[0], besti[1]]
+            elif d < best[1]:
+                best, besti = [best[0], d, best[1]], [besti[0], k, besti[1]]
+            elif d < best[2]:
+                best[2], besti[2] = d, k
+        dists.append(best)
+        idxs.append(besti)
+    return np.sqrt(np.array(dists, dtype=np.float32)), np.array(idxs)
+
+
+def ref_knn(query: np.ndarray, reference: np.ndarray, k: int):
+    idx = [
+        sorted(range(len(reference)), key=lambda j, q=q: (float(_sq(q, reference[j])), j))[:k]
+        for q in query
+    ]
+    return np.array(idx)
+
+
+def _cloud(batch: int, n: int, seed: int, scale: float = 0.1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, n, 3, generator=g) * scale
+
+
+@pytest.mark.parametrize("start", [0, 7])
+def test_fps_matches_kernel_loop(start: int) -> None:
+    xyz = _cloud(2, 90, seed=1)
+    idx = P.farthest_point_sample(xyz, 25, start_index=start)
+    assert idx.dtype == torch.int64 and idx.shape == (2, 25)
+    for b in range(2):
+        assert idx[b].tolist() == ref_fps(xyz[b].numpy(), 25, start)
+
+
+def test_fps_sq_dist_table_is_the_pairwise_table() -> None:
+    xyz = _cloud(2, 70, seed=2)
+    idx, table = P.farthest_point_sample_with_sq_dist(xyz, 20)
+    assert torch.equal(idx, P.farthest_point_sample(xyz, 20))
+    assert torch.equal(table, P.pairwise_sq_dist(P.group_points(xyz, idx), xyz))
+
+
+def test_pairwise_sq_dist_is_the_kernel_formula_across_row_blocks() -> None:
+    a, b = _cloud(1, 37, seed=14), _cloud(1, 5000, seed=15)  # several row blocks
+    diff = a.unsqueeze(2) - b.unsqueeze(1)
+    sq = diff * diff
+    expected = (sq[..., 0] + sq[..., 1]) + sq[..., 2]
+    assert torch.equal(P.pairwise_sq_dist(a, b), expected)
+
+
+def test_fps_near_origin_exclusion_is_opt_in() -> None:
+    # A centred cloud with many points within 3.16 cm of the origin.
+    xyz = _cloud(1, 80, seed=3, scale=0.03)
+    near = (xyz[0].square().sum(-1) <= 1e-3).nonzero().flatten().tolist()
+    assert len(near) > 20
+    every = P.farthest_point_sample(xyz, 80)
+    assert sorted(every[0].tolist()) == list(range(80))  # default: a permutation
+    faithful = P.farthest_point_sample(xyz, 30, exclude_near_origin=True)
+    assert faithful[0].tolist() == ref_fps(xyz[0].numpy(), 30, exclude=True)
+    assert not set(faithful[0, 1:].tolist()) & set(near)
+
+
+def test_fps_all_points_excluded_gives_index_zero() -> None:
+    xyz = _cloud(1, 10, seed=4, scale=0.001)
+    assert P.farthest_point_sample(xyz, 5, exclude_near_origin=True).tolist() == [[0] * 5]
+
+
+def test_fps_duplicate_points_tie_to_lowest_index() -> None:
+    xyz = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    assert P.farthest_point_sample(xyz, 3).tolist() == [[0, 1, 3]]
+
+
+@pytest.mark.parametrize(("radius", "nsample"), [(0.05, 8), (0.12, 16), (0.5, 32), (0.02, 4)])
+def test_ball_query_matches_kernel_loop(radius: float, nsample: int) -> None:
+    # Radii from nearly empty balls (sparse path, padding) to full ones (dense path).
+    xyz = _cloud(2, 60, seed=5)
+    centres = torch.cat([xyz[:, :10], _cloud(2, 5, seed=6)], dim=1)  # some centres off-cloud
+    idx = P.ball_query(radius, nsample, xyz, centres)
+    assert idx.dtype == torch.int64 and idx.shape == (2, 15, nsample)
+    for b in range(2):
+        assert idx[b].tolist() == ref_ball_query(
+            xyz[b].numpy(), centres[b].numpy(), radius, nsample
+        )
+
+
+def test_ball_query_is_strict_and_pads_with_first_found() -> None:
+    xyz = torch.tensor([[[0.5, 0, 0], [0.1, 0, 0], [0.0, 0, 0], [0.2, 0, 0]]])
+    centre = torch.zeros(1, 1, 3)
+    # d² = 0.25 equals r² = 0.25 for index 0: excluded (strict <).
+    assert P.ball_query(0.5, 5, xyz, centre).tolist() == [[[1, 2, 3, 1, 1]]]
+    assert P.ball_query(0.01, 3, xyz + 5.0, centre).tolist() == [[[0, 0, 0]]]  # none found
+
+
+def test_ball_query_more_samples_than_points() -> None:
+    xyz = _cloud(1, 6, seed=7)
+    idx = P.ball_query(10.0, 9, xyz, xyz[:, :2])
+    assert idx.tolist() == [[[0, 1, 2, 3, 4, 5, 0, 0, 0]] * 2]
+
+
+def test_group_points_gathers_and_scatters_gradients() -> None:
+    g = torch.Generator().manual_seed(8)
+    features = torch.randn(2, 7, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    idx = torch.randint(0, 7, (2, 4, 5), generator=g)
+    out = P.group_points(features, idx)
+    assert out.shape == (2, 4, 5, 3)
+    for b in range(2):
+        for s in range(4):
+            for j in range(5):
+                assert torch.equal(out[b, s, j], features[b, idx[b, s, j]])
+    assert torch.autograd.gradcheck(lambda f: P.group_points(f, idx), (features,))
+
+
+def test_knn_matches_sorted_loop_with_ties_to_lower_index() -> None:
+    reference = _cloud(2, 40, seed=9)
+    reference[:, 20:30] = reference[:, 0:10]  # duplicates: exact ties
+    query = torch.cat([reference[:, :6], _cloud(2, 6, seed=10)], dim=1)
+    dist, idx = P.knn(query, reference, 5)
+    for b in range(2):
+        assert idx[b].tolist() == ref_knn(query[b].numpy(), reference[b].numpy(), 5).tolist()
+    expected = (P.group_points(reference, idx) - query.unsqueeze(2)).norm(dim=-1)
+    torch.testing.assert_close(dist, expected)
+    assert (dist[..., 1:] >= dist[..., :-1]).all()
+
+
+def test_smallest_k_along_a_middle_dim() -> None:
+    values = torch.tensor([[[3.0, 1.0], [1.0, 1.0], [2.0, 1.0], [1.0, 0.0]]])  # (1, 4, 2)
+    best, idx = P.smallest_k(values, 2, dim=1)
+    assert idx.tolist() == [[[1, 3], [3, 0]]] and best.tolist() == [[[1.0, 0.0], [1.0, 1.0]]]
+
+
+def test_three_nn_matches_kernel_loop_and_accepts_the_fps_table() -> None:
+    unknown = _cloud(2, 50, seed=11)
+    unknown[:, 40:] = unknown[:, :10]
+    known_idx, table = P.farthest_point_sample_with_sq_dist(unknown, 12)
+    known = P.group_points(unknown, known_idx)
+    dist, idx = P.three_nn(unknown, known)
+    dist_t, idx_t = P.three_nn(unknown, known, sq_dist=table)
+    assert torch.equal(idx, idx_t) and torch.equal(dist, dist_t)
+    for b in range(2):
+        ref_dist, ref_idx = ref_three_nn(unknown[b].numpy(), known[b].numpy())
+        assert idx[b].tolist() == ref_idx.tolist()
+        np.testing.assert_allclose(dist[b].numpy(), ref_dist, rtol=1e-6)
+
+
+def test_three_nn_interpolate_matches_loop_and_differentiates_features_only() -> None:
+    g = torch.Generator().manual_seed(12)
+    unknown = torch.randn(2, 9, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    known = torch.randn(2, 5, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    features = torch.randn(2, 5, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    out = P.three_nn_interpolate(unknown, known, features)
+    dist, idx = ref_three_nn(unknown[0].detach().numpy(), known[0].detach().numpy())
+    for i in range(9):
+        recip = [1.0 / (float(d) + 1e-8) for d in dist[i]]
+        expected = sum(r / sum(recip) * features[0, idx[i, j]] for j, r in enumerate(recip))
+        torch.testing.assert_close(out[0, i], expected, rtol=1e-5, atol=1e-6)
+    out.sum().backward()
+    assert unknown.grad is None and known.grad is None and features.grad is not None
+    assert torch.autograd.gradcheck(
+        lambda f: P.three_nn_interpolate(unknown.detach(), known.detach(), f), (features,)
+    )
+
+
+def test_float64_inputs_keep_their_dtype() -> None:
+    xyz = _cloud(1, 30, seed=13).double()
+    _, table = P.farthest_point_sample_with_sq_dist(xyz, 5)
+    assert table.dtype == torch.float64
+    assert P.knn(xyz, xyz, 2)[0].dtype == torch.float64
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: P.farthest_point_sample(torch.zeros(1, 4, 2), 2), r"\(B, N, 3\)"),
+        (lambda: P.farthest_point_sample(torch.zeros(1, 4, 3), 5), "npoint"),
+        (lambda: P.farthest_point_sample(torch.zeros(1, 4, 3), 2, start_index=4), "start_index"),
+        (lambda: P.ball_query(0.1, 0, torch.zeros(1, 4, 3), torch.zeros(1, 1, 3)), "nsample"),
+        (lambda: P.knn(torch.zeros(1, 2, 3), torch.zeros(1, 4, 3), 5), "k must be"),
+        (lambda: P.three_nn(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3)), "at least 3"),
+        (lambda: P.farthest_point_sample(torch.zeros(1, 4, 3, dtype=torch.long), 2), "floating"),
+    ],
+)
+def test_bad_inputs_say_what_is_wrong(call, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        call()
