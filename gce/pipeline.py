@@ -29,6 +29,7 @@ from gce.recipe_schema import STAGE_NAMES
 
 STAGES: dict[str, str] = {
     "shape_stage1": "gce.stages.shape_stage1:ShapeStage1Stage",
+    "shape_stage2": "gce.stages.shape_stage2:ShapeStage2Stage",
     "prototypes": "gce.stages.prototypes:PrototypesStage",
     "pose": "gce.stages.pose:PoseStage",
 }

@@ -150,7 +150,10 @@ class PrototypesConfig:
         image_size: Square render side in pixels, a multiple of the encoder's patch size
             (paper appendix: 224).
         fov_degrees: Field of view of the perspective cameras.
-        camera_distance: ρ, camera distance from the origin in units of the box diagonal.
+        camera_distance: ρ, camera distance from the origin in units of the box diagonal
+            (ssr-spec §6.2: 1.2-2). The default 1.3 with a 50° field of view keeps the
+            bounding sphere (radius ≤ 0.5) inside the frame (asin(0.5 / 1.3) = 22.6° < 25°)
+            while the object fills most of it.
         light_position: Point light position in the normalised object frame; ``None`` puts
             it at each camera centre (a headlight).
         ambient: Ambient shading weight (PyTorch3D default 0.5).
@@ -173,7 +176,7 @@ class PrototypesConfig:
     token_type: str | None = None
     image_size: int = 224
     fov_degrees: float = 50.0
-    camera_distance: float = 1.5
+    camera_distance: float = 1.3
     light_position: tuple[float, ...] | None = None
     ambient: float = 0.5
     diffuse: float = 0.3

@@ -37,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
             f"'{STAGE}'. Add it to 'stages:' (after shape_stage1)."
         )
     before = [s for s in STAGE_NAMES[: STAGE_NAMES.index(STAGE)] if s in stages]
-    console = Console(stderr=True, highlight=False)
+    # markup off: the pipeline's "[stage]" prefixes are text, not rich tags
+    console = Console(stderr=True, highlight=False, markup=False, soft_wrap=True)
     pipeline = Pipeline(loaded, log=console.print)
     results = pipeline.run(before, force=False) if before else []
     results += pipeline.run([STAGE], force=args.force)

@@ -30,6 +30,19 @@ class PrototypesStage(Stage):
     name = "prototypes"
     consumes = ("shape_stage1",)
 
+    def __init__(self, loaded: Any) -> None:
+        super().__init__(loaded)
+        if loaded.recipe.data is not None:  # fail before stage 1 trains, not after
+            from gce.prototypes import no_meshes_error, reader_has_meshes
+
+            reader = self.reader()
+            if not reader_has_meshes(reader):
+                raise no_meshes_error(reader)
+
+    def reader(self) -> Any:
+        """The dataset reader of the recipe's data node (its DataModule's ``reader``)."""
+        return self.loaded.recipe.data.build(self.loaded.registry).reader
+
     @property
     def section(self) -> PrototypesConfig:
         """The recipe's ``prototypes`` section (defaults when absent)."""
@@ -98,15 +111,12 @@ class PrototypesStage(Stage):
 
     def config(self) -> Any:
         """The hashed settings, the resolved encoder node, weights and token type, the data."""
+        from gce.prototypes import hashed_settings
+
         section = self.section
-        hashed = {
-            f.name: getattr(section, f.name)
-            for f in dataclasses.fields(section)
-            if f.name not in (*PrototypesConfig.UNHASHED, "image_encoder", "token_type")
-        }
         return {
             "seed": section.seed,
-            "stage": hashed,
+            "stage": hashed_settings(section),
             "image_encoder": self.encoder_spec(),
             "weights": self.weights_path(),
             "token_type": self.token_type()[0],
@@ -123,7 +133,6 @@ class PrototypesStage(Stage):
 
     def run(self, context: StageContext) -> dict[str, Any]:
         """Compute c_sem, write the artifact and its visualisations."""
-        from gce.data.datamodules import make_reader
         from gce.prototypes import (
             VIZ_DIR,
             build_prototypes,
@@ -136,7 +145,7 @@ class PrototypesStage(Stage):
         section = self.section
         stage1_input = context.inputs["shape_stage1"]
         stage1 = load_stage1_artifact(stage1_input.path)
-        reader = make_reader(self.loaded.recipe.data.config)
+        reader = self.reader()
         spec = self.encoder_spec()
         token, origin = self.token_type()
         encoder = spec.build(self.loaded.registry)
