@@ -187,24 +187,41 @@ def _display(path: Path) -> str:
 def apply_overrides(
     config: DictConfig, overrides: Sequence[str], origins: dict[str, str]
 ) -> DictConfig:
-    """Merge dotted ``key=value`` overrides into ``config``.
+    """Apply command-line overrides in order: ``key=value`` merges, ``~key`` deletes.
+
+    A mapping value merges into the node it overrides (other keys stay); delete the node
+    first to replace it whole: ``~pose.fusion 'pose.fusion={name: none, feature_dim: 128}'``.
 
     Raises:
-        RecipeError: An override is not of the form ``key=value``.
+        RecipeError: An override is malformed or deletes a key that does not exist.
     """
     for item in overrides:
+        if item.startswith("~"):
+            key = item[1:]
+            parent_key, _, leaf = key.rpartition(".")
+            parent = OmegaConf.select(config, parent_key) if parent_key else config
+            if not key or "=" in key or not isinstance(parent, DictConfig) or leaf not in parent:
+                raise RecipeError(
+                    f"override '{item}': there is no key '{key}' to delete (~key deletes an "
+                    "existing key, e.g. ~pose.fusion)."
+                )
+            del parent[leaf]
+            for path in [p for p in origins if p == key or p.startswith(f"{key}.")]:
+                del origins[path]
+            continue
         key, sep, _ = item.partition("=")
-        if not sep or not key or key.startswith(("+", "~", "-")):
+        if not sep or not key or key.startswith(("+", "-")):
             raise RecipeError(
-                f"override '{item}' is not of the form key=value (e.g. pose.epochs=5, "
-                "tracking.wandb=true). Options such as --force go before the recipe's overrides."
+                f"override '{item}' is not of the form key=value or ~key (e.g. pose.epochs=5, "
+                "tracking.wandb=true, ~pose.fusion)."
             )
-    try:
-        dotlist = OmegaConf.from_dotlist(list(overrides))
-    except OmegaConfBaseException as error:
-        raise RecipeError(f"cannot parse the overrides {list(overrides)}: {error}") from error
-    _record_origins(dotlist, "", COMMAND_LINE, origins)
-    return OmegaConf.merge(config, dotlist)
+        try:
+            dotlist = OmegaConf.from_dotlist([item])
+        except OmegaConfBaseException as error:
+            raise RecipeError(f"cannot parse the override '{item}': {error}") from error
+        _record_origins(dotlist, "", COMMAND_LINE, origins)
+        config = OmegaConf.merge(config, dotlist)
+    return config
 
 
 def resolve(config: DictConfig, source: str) -> dict[str, Any]:

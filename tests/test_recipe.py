@@ -156,3 +156,11 @@ def test_saved_recipe_reloads_to_the_same_recipe(tmp_path: Path, base: Path, fak
     text = saved.read_text()
     assert "# plugin pose.fusion: gce.fusions/fake_fusion from built-in" in text
     assert load_recipe(saved).recipe.pose == loaded.recipe.pose
+
+
+def test_delete_then_replace_a_node(base: Path, fake_registry) -> None:
+    loaded = load_recipe(base, ["~pose.fusion", "pose.fusion={name: fake_fusion, heads: 3}"])
+    assert loaded.recipe.pose.fusion.config.feature_dim == 8  # the base's 16 is gone
+    assert loaded.recipe.pose.fusion.config.heads == 3
+    with pytest.raises(RecipeError, match=r"no key 'pose\.nothing' to delete"):
+        load_recipe(base, ["~pose.nothing"])
