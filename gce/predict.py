@@ -258,16 +258,7 @@ class PoseModel:
             for k, v in default_collate(samples).items()
         }
         batch = BatchAugmenter(AugmentConfig.off())(batch)  # centre + identity transform
-        encoder = self.network.image_encoder
-        # the same call as PoseTask.predict_batch (gce/tasks/pose.py)
-        out = self.network(
-            points=batch["points"],
-            center=batch["center"],
-            image=batch[encoder.input_key],
-            choose=batch["choose"],
-            category=batch["category"],
-            observed=batch.get("points_camera"),
-        )
+        out = self.network.forward_batch(batch)  # as PoseTask.predict_batch
         rotation, translation, size = pose_to_camera(out.rotation, out.translation, out.size, batch)
         return {
             "rotation": rotation,

@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from gce import safe_pickle
+from gce.categories import HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC, symmetric_ids
 from gce.data.models import dense_surface_samples, load_mesh
 from gce.data.reader import DatasetReader
 from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
@@ -85,19 +86,8 @@ class HouseCat6D(DatasetReader):
     """
 
     format: ClassVar[str] = "housecat6d"
-    categories: ClassVar[tuple[str, ...]] = (
-        "box",
-        "bottle",
-        "can",
-        "cup",
-        "remote",
-        "teapot",
-        "cutlery",
-        "glass",
-        "shoe",
-        "tube",
-    )
-    symmetric: ClassVar[frozenset[int]] = frozenset({1, 2, 7})
+    categories: ClassVar[tuple[str, ...]] = HOUSECAT6D_CATEGORIES
+    symmetric: ClassVar[frozenset[int]] = symmetric_ids(HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC)
 
     def __init__(self, root: str | Path, extra_channels: tuple[str, ...] = ("parts",)) -> None:
         super().__init__(root)

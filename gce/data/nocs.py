@@ -49,6 +49,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 
 from gce import safe_pickle
+from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
 from gce.data.reader import DatasetReader
 from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
 from gce.errors import DataError, UserError
@@ -83,8 +84,8 @@ class NOCS(DatasetReader):
     """
 
     format: ClassVar[str] = "nocs"
-    categories: ClassVar[tuple[str, ...]] = ("bottle", "bowl", "camera", "can", "laptop", "mug")
-    symmetric: ClassVar[frozenset[int]] = frozenset({0, 1, 3})
+    categories: ClassVar[tuple[str, ...]] = NOCS_CATEGORIES
+    symmetric: ClassVar[frozenset[int]] = symmetric_ids(NOCS_CATEGORIES, NOCS_SYMMETRIC)
     splits: ClassVar[tuple[str, ...]] = ("train", "test")
 
     def __init__(

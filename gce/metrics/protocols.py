@@ -11,6 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 
+from gce.categories import (
+    HOUSECAT6D_CATEGORIES,
+    HOUSECAT6D_SYMMETRIC,
+    NOCS_CATEGORIES,
+    NOCS_SYMMETRIC,
+)
 from gce.errors import UserError
 
 
@@ -62,8 +68,8 @@ IOU_POSE_THRESHOLD = 0.1
 PROTOCOLS: dict[str, Protocol] = {
     "nocs": Protocol(
         name="nocs",
-        classes=("bottle", "bowl", "camera", "can", "laptop", "mug"),
-        symmetric=frozenset({"bottle", "bowl", "can"}),
+        classes=NOCS_CATEGORIES,
+        symmetric=NOCS_SYMMETRIC,
         handle_class="mug",
         degrees=(5, 10),
         shifts_cm=(2, 5),
@@ -73,19 +79,8 @@ PROTOCOLS: dict[str, Protocol] = {
     ),
     "housecat6d": Protocol(
         name="housecat6d",
-        classes=(
-            "box",
-            "bottle",
-            "can",
-            "cup",
-            "remote",
-            "teapot",
-            "cutlery",
-            "glass",
-            "shoe",
-            "tube",
-        ),
-        symmetric=frozenset({"bottle", "can", "glass"}),
+        classes=HOUSECAT6D_CATEGORIES,
+        symmetric=HOUSECAT6D_SYMMETRIC,
         handle_class=None,
         degrees=(5, 10),
         shifts_cm=(2, 5, 10),

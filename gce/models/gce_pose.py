@@ -19,7 +19,8 @@ the pose task maps them back with the batch's augmentation transform.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -196,6 +197,21 @@ class GCEPoseNet(nn.Module):
         trainable = any(p.requires_grad for p in self.image_encoder.parameters())
         with torch.set_grad_enabled(trainable and torch.is_grad_enabled()):
             return self.image_encoder(image, token_type=self.observation_tokens)
+
+    def forward_batch(self, batch: Mapping[str, Any]) -> NetworkOutput:
+        """Run :meth:`forward` on a batch in the data format of :mod:`gce.data.sample`.
+
+        Reads ``points``, ``center``, the image encoder's input (``batch[input_key]``),
+        ``choose``, ``category`` and, when present, the un-augmented ``points_camera``.
+        """
+        return self(
+            points=batch["points"],
+            center=batch["center"],
+            image=batch[self.image_encoder.input_key],
+            choose=batch["choose"],
+            category=batch["category"],
+            observed=batch.get("points_camera"),
+        )
 
     def forward(
         self,

@@ -85,15 +85,7 @@ class PoseTask(pl.LightningModule):
     # ----------------------------------------------------------------- forward
     def predict_batch(self, batch: dict[str, Any]) -> tuple[NetworkOutput, PosePrediction]:
         """Run the network and map its outputs to the camera frame."""
-        encoder = self.network.image_encoder
-        out = self.network(
-            points=batch["points"],
-            center=batch["center"],
-            image=batch[encoder.input_key],
-            choose=batch["choose"],
-            category=batch["category"],
-            observed=batch.get("points_camera"),
-        )
+        out = self.network.forward_batch(batch)
         rotation, translation, size = pose_to_camera(out.rotation, out.translation, out.size, batch)
         prediction = PosePrediction(
             keypoints=to_camera_points(out.keypoints, batch),

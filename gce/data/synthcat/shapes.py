@@ -28,19 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from gce.categories import HOUSECAT6D_CATEGORIES
+
 #: HouseCat6D categories in the dataset's order; class id = index + 1 (datasets-and-eval §1.5).
-CATEGORIES: tuple[str, ...] = (
-    "box",
-    "bottle",
-    "can",
-    "cup",
-    "remote",
-    "teapot",
-    "cutlery",
-    "glass",
-    "shoe",
-    "tube",
-)
+CATEGORIES: tuple[str, ...] = HOUSECAT6D_CATEGORIES
 
 #: Categories whose models are symmetric about their y axis (AG-Pose / HouseCat6D eval).
 SYMMETRIC_CATEGORIES: frozenset[str] = frozenset({"bottle", "can", "glass"})
