@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from importlib.metadata import entry_points
 
 import pytest
 import torch
@@ -41,7 +42,10 @@ def test_default_is_agpose_sized() -> None:
     ids=["tiny", "features", "conv2d"],
 )
 def test_plugin_contract(config: Config) -> None:
-    check_point_encoder(PointNet2MSG, config)
+    declared = {ep.name for ep in entry_points(group="gce.encoders")}
+    # The registry check runs once the entry point is declared in pyproject.toml.
+    name = "pointnet2_msg" if "pointnet2_msg" in declared else None
+    check_point_encoder(PointNet2MSG, config, name=name)
 
 
 @pytest.mark.parametrize("in_features", [0, 2])
