@@ -58,9 +58,13 @@ class PoseStage(Stage):
 
     @property
     def consumes(self) -> tuple[str, ...]:  # type: ignore[override]
-        """The shape stages, when the prior reads them."""
+        """The shape stages the prior reads (stage 2 for instances, prototypes for semantics)."""
         prior = self.loaded.registry.get("gce.priors", self._pose.prior.name)
-        return () if prior.points is None else ("shape_stage1", "prototypes", "shape_stage2")
+        if prior.points is None:
+            return ()
+        wanted = {"shape_stage1": True, "prototypes": prior.semantic}
+        wanted["shape_stage2"] = prior.points == "instance"
+        return tuple(name for name, used in wanted.items() if used)
 
     @property
     def _pose(self) -> PoseConfig:
