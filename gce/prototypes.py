@@ -49,6 +49,7 @@ from safetensors.torch import load_file, save_file
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from gce.artifact_files import read_header
 from gce.data.sample import IMAGENET_MEAN, IMAGENET_STD
 from gce.errors import DataError, PluginError, UserError
 from gce.models.image_features import sample_upsampled
@@ -661,27 +662,14 @@ def load_prototypes(directory: Path | str) -> SemanticPrototypes:
     """
     directory = Path(directory)
     header_path, tensor_path = directory / HEADER_FILE, directory / C_SEM_FILE
-    for path in (header_path, tensor_path):
-        if not path.is_file():
-            raise DataError(
-                f"{path}: missing; {directory} is not a complete prototypes artifact. Rerun "
-                "`gce prototypes RECIPE --force`."
-            )
-    try:
-        header = json.loads(header_path.read_text())
-    except json.JSONDecodeError as error:
-        raise DataError(f"{header_path}: not valid JSON ({error}); rerun with --force.") from error
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise UserError(
-            f"{header_path}: not a semantic-prototypes artifact (format "
-            f"{header.get('format') if isinstance(header, dict) else header!r}, expected "
-            f"{FORMAT_NAME!r})."
-        )
-    if header.get("version") != FORMAT_VERSION:
-        raise UserError(
-            f"{header_path}: prototypes format version {header.get('version')!r}; this gce "
-            f"reads version {FORMAT_VERSION}. Rerun `gce prototypes RECIPE --force`."
-        )
+    header = read_header(
+        header_path,
+        [tensor_path],
+        FORMAT_NAME,
+        FORMAT_VERSION,
+        "semantic-prototypes artifact",
+        "gce prototypes RECIPE --force",
+    )
     tensors = load_file(str(tensor_path))
     try:
         names = list(header["category_names"])

@@ -22,6 +22,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from gce.artifact_files import write_report_files
 from gce.shape_artifact import Stage1Artifact
 
 __all__ = ["ReconstructionReport", "reconstruction_report", "write_report"]
@@ -139,14 +140,4 @@ def write_report(report: ReconstructionReport, directory: Path | str) -> dict[st
     Returns:
         The written paths by format (``markdown``, ``csv``, ``json``).
     """
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "markdown": directory / "reconstruction.md",
-        "csv": directory / "reconstruction.csv",
-        "json": directory / "reconstruction.json",
-    }
-    paths["markdown"].write_text(report.to_markdown())
-    paths["csv"].write_text(report.to_csv())
-    paths["json"].write_text(report.to_json())
-    return paths
+    return write_report_files(report, directory, "reconstruction")

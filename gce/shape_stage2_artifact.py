@@ -26,7 +26,8 @@ from typing import Any
 
 from safetensors.torch import load_file, save_file
 
-from gce.errors import DataError, UserError
+from gce.artifact_files import read_header
+from gce.errors import DataError
 from gce.models.shape_regressor import ShapeRegressor
 from gce.registry import Registry, get_registry
 
@@ -126,26 +127,14 @@ def load_stage2_artifact(directory: Path | str, registry: Registry | None = None
     """
     directory = Path(directory)
     header_path, weights = directory / "regressor.json", directory / "regressor.safetensors"
-    for path in (header_path, weights):
-        if not path.is_file():
-            raise DataError(
-                f"{path}: missing from the stage-2 artifact; rerun "
-                "`gce fit RECIPE --stage shape_stage2 --force`."
-            )
-    try:
-        header = json.loads(header_path.read_text())
-    except json.JSONDecodeError as error:
-        raise DataError(f"{header_path}: not valid JSON ({error}); rerun stage 2.") from error
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise UserError(
-            f"{header_path}: not a stage-2 regressor artifact (expected format {FORMAT_NAME!r}). "
-            "Point the recipe at a shape_stage2 artifact."
-        )
-    if header.get("version") != FORMAT_VERSION:
-        raise UserError(
-            f"{header_path}: stage-2 artifact format version {header.get('version')!r}; this gce "
-            f"reads version {FORMAT_VERSION}. Rerun `gce fit RECIPE --stage shape_stage2 --force`."
-        )
+    header = read_header(
+        header_path,
+        [weights],
+        FORMAT_NAME,
+        FORMAT_VERSION,
+        "stage-2 regressor artifact",
+        "gce fit RECIPE --stage shape_stage2 --force",
+    )
     try:
         regressor = build_regressor(
             header["encoder"],

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from gce.artifact_files import write_report_files
 from gce.geometry.chamfer import chamfer_distance
 from gce.shape_bank import ShapeBank
 
@@ -181,14 +182,4 @@ def evaluate_stage2(
 
 def write_stage2_report(report: Stage2Report, directory: Path | str) -> dict[str, Path]:
     """Write ``stage2.md``, ``stage2.csv`` and ``stage2.json``; return the paths by format."""
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "markdown": directory / "stage2.md",
-        "csv": directory / "stage2.csv",
-        "json": directory / "stage2.json",
-    }
-    paths["markdown"].write_text(report.to_markdown())
-    paths["csv"].write_text(report.to_csv())
-    paths["json"].write_text(report.to_json())
-    return paths
+    return write_report_files(report, directory, "stage2")
