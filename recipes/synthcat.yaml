@@ -16,7 +16,9 @@ data:
     frames_per_scene: 8            # views per scene
     instances_per_category: 4      # training instances per category
     heldout_per_category: 1        # held-out instances, test scenes only
-    val_scenes: 1                  # new views of training instances
+    val_scenes: 2                  # validation scenes (never test instances)
+    val_heldout_per_category: 1    # instances seen only in val scenes: stage 2 and pose are
+                                   # validated on unseen instances without touching test_scene*
     test_scenes: 2                 # held-out instances
     width: 320                     # frame size (HouseCat6D: 1096 x 852)
     height: 240

@@ -403,7 +403,9 @@ class SynthGenerateConfig:
         frames_per_scene: Frames per scene.
         instances_per_category: Training instances per category.
         heldout_per_category: Held-out instances per category (test scenes only).
-        val_scenes: Validation scenes (new views of training instances).
+        val_scenes: Validation scenes.
+        val_heldout_per_category: Instances per category seen only in the validation scenes
+            (0: the validation scenes show training instances).
         test_scenes: Test scenes (held-out instances).
         width: Frame width in pixels.
         height: Frame height in pixels.
@@ -418,6 +420,7 @@ class SynthGenerateConfig:
     instances_per_category: int = 4
     heldout_per_category: int = 1
     val_scenes: int = 1
+    val_heldout_per_category: int = 0
     test_scenes: int = 2
     width: int = 320
     height: int = 240
@@ -458,6 +461,7 @@ class SynthCatDataModule(PoseDataModule):
             instances_per_category=options.instances_per_category,
             heldout_per_category=options.heldout_per_category,
             val_scenes=options.val_scenes,
+            val_heldout_per_category=options.val_heldout_per_category,
             test_scenes=options.test_scenes,
             size=(options.width, options.height),
             categories=options.categories,

@@ -352,3 +352,37 @@ def test_gce_data_synth_rejects_bad_arguments(
     with pytest.raises(UserError, match=message):
         command.run(args)
     assert not (tmp_path / "x").exists()
+
+
+def test_validation_only_instances_stay_out_of_train_and_test(tmp_path) -> None:
+    import json
+
+    from gce.data.housecat6d import HouseCat6D
+    from gce.data.synthcat import generate
+
+    generate(
+        tmp_path / "d",
+        scenes=1,
+        frames_per_scene=1,
+        instances_per_category=1,
+        heldout_per_category=1,
+        val_heldout_per_category=1,
+        val_scenes=1,
+        test_scenes=1,
+        size=(64, 48),
+        categories=["box", "cup"],
+        objects_per_scene=(2, 2),
+    )
+    manifest = json.loads((tmp_path / "d" / "synthcat.json").read_text())
+    val = set(manifest["val_instances"])
+    assert val and not val & set(manifest["train_instances"])
+    assert not val & set(manifest["heldout_instances"])
+    reader = HouseCat6D(tmp_path / "d")
+    trained = {model for model, _ in reader.training_instances()}
+    assert not trained & val  # the shape stages never see them
+    seen_in_val = {
+        label.model_id
+        for record in reader.frames("val")
+        for label in (reader.load_labels(record).gt or [])
+    }
+    assert seen_in_val and seen_in_val <= val

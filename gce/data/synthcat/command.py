@@ -49,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="validation scenes: new scenes of training instances (default 1)",
     )
     parser.add_argument(
+        "--val-heldout-per-category",
+        type=int,
+        default=0,
+        help="instances per category seen only in the validation scenes (default 0: the "
+        "validation scenes show training instances)",
+    )
+    parser.add_argument(
         "--test-scenes", type=int, default=1, help="test scenes of held-out instances (default 1)"
     )
     parser.add_argument(
@@ -94,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         categories=categories,
         val_scenes=args.val_scenes,
+        val_heldout_per_category=args.val_heldout_per_category,
         test_scenes=args.test_scenes,
         objects_per_scene=(lo, hi),
         depth_noise=not args.no_depth_noise,

@@ -67,7 +67,11 @@ class SynthConfig:
         heldout_per_category: Held-out (test) instances per category.
         seed: Dataset seed.
         size: Image (width, height).
-        val_scenes: Number of ``val_scene*`` (training instances, new scenes and views).
+        val_scenes: Number of ``val_scene*``: new scenes and views of the training instances,
+            or of the validation-only instances when ``val_heldout_per_category > 0``.
+        val_heldout_per_category: Instances per category that appear only in ``val_scene*``
+            (never trained on, never in the test scenes), so validation measures unseen
+            instances without touching the test split. 0: val scenes show training instances.
         test_scenes: Number of ``test_scene*`` (held-out instances).
         categories: Categories to generate, in HouseCat6D order; ids stay those of §1.5.
         objects_per_scene: (min, max) objects per scene (capped by the instances available).
@@ -85,6 +89,7 @@ class SynthConfig:
     categories: tuple[str, ...] = CATEGORIES
     objects_per_scene: tuple[int, int] = (4, 7)
     depth_noise: bool = True
+    val_heldout_per_category: int = 0
 
     def validate(self) -> None:
         """Raise :class:`UserError` naming the first invalid parameter."""
@@ -100,6 +105,7 @@ class SynthConfig:
             ("instances_per_category", self.instances_per_category, 1),
             ("heldout_per_category", self.heldout_per_category, 0),
             ("val_scenes", self.val_scenes, 0),
+            ("val_heldout_per_category", self.val_heldout_per_category, 0),
             ("test_scenes", self.test_scenes, 0),
         ]
         for name, value, low in checks:
@@ -159,9 +165,24 @@ def instance_split(config: SynthConfig) -> tuple[list[str], list[str]]:
     return train, heldout
 
 
+def val_instances(config: SynthConfig) -> list[str]:
+    """Model names shown in the val scenes: the validation-only pool, else the training one."""
+    start = config.instances_per_category + config.heldout_per_category
+    pool = [
+        model_name(c, i)
+        for c in config.categories
+        for i in range(start, start + config.val_heldout_per_category)
+    ]
+    return pool or instance_split(config)[0]
+
+
 def build_shapes(config: SynthConfig) -> dict[str, SynthShape]:
-    """All instances (training and held-out) by model name."""
-    n = config.instances_per_category + config.heldout_per_category
+    """All instances (training, held-out and validation-only) by model name."""
+    n = (
+        config.instances_per_category
+        + config.heldout_per_category
+        + config.val_heldout_per_category
+    )
     shapes = {}
     for category in config.categories:
         for i in range(n):
@@ -180,7 +201,7 @@ def plan_scenes(config: SynthConfig) -> list[ScenePlan]:
     plans = []
     splits = [
         ("train", config.scenes, train, lambda i: f"scene{i + 1:02d}"),
-        ("val", config.val_scenes, train, lambda i: f"val_scene{i + 1}"),
+        ("val", config.val_scenes, val_instances(config), lambda i: f"val_scene{i + 1}"),
         ("test", config.test_scenes, heldout, lambda i: f"test_scene{i + 1}"),
     ]
     for split, count, pool, namer in splits:
@@ -307,6 +328,7 @@ def _manifest(config: SynthConfig, complete: bool) -> dict:
         "config": asdict(config),
         "train_instances": train,
         "heldout_instances": heldout,
+        "val_instances": val_instances(config),
         "complete": complete,
     }
 
@@ -379,6 +401,7 @@ def generate(
     workers: int = 0,
     categories: list[str] | tuple[str, ...] | None = None,
     val_scenes: int = 1,
+    val_heldout_per_category: int = 0,
     test_scenes: int = 1,
     objects_per_scene: tuple[int, int] = (4, 7),
     depth_noise: bool = True,
@@ -401,7 +424,9 @@ def generate(
         size: Image (width, height).
         workers: Worker processes (0 = render in this process).
         categories: Subset of the HouseCat6D categories (default all ten).
-        val_scenes: Validation scenes (training instances, new scenes and views).
+        val_scenes: Validation scenes (new scenes and views).
+        val_heldout_per_category: Validation-only instances per category (0: the val scenes
+            show training instances).
         test_scenes: Test scenes (held-out instances).
         objects_per_scene: (min, max) objects per scene.
         depth_noise: Sensor-like depth noise and holes.
@@ -431,6 +456,7 @@ def generate(
         categories=chosen,
         objects_per_scene=(int(objects_per_scene[0]), int(objects_per_scene[1])),
         depth_noise=bool(depth_noise),
+        val_heldout_per_category=int(val_heldout_per_category),
     )
     config.validate()
     root = Path(out_dir)
