@@ -2,8 +2,9 @@
 
 Issue 6's "Done when": stage 2's reconstruction of held-out views must beat the category
 prototype c^k (the mean-shape prior). For every instance of the validation split (``val``:
-training instances in new views, never a test scene) the chamfer distance — squared, two-way,
-mean over points, ×10⁻³, NOCS space as the paper's appendix evaluates — is computed between
+new views of training instances or validation-only instances, never a test scene) the
+chamfer distance — squared, two-way, mean over points, ×10⁻³, NOCS space as the paper's
+appendix evaluates — is computed between
 
 - the stage-2 reconstruction from the observed, centred partial cloud and the complete GT
   cloud, and
@@ -76,7 +77,7 @@ class Stage2Report:
             "# Stage 2: shape reconstruction from partial observations",
             "",
             f"Chamfer distance (×10⁻³): squared, two-way, mean over points, NOCS space, against "
-            f"the complete GT cloud; `{self.split}` split (training instances in new views); "
+            f"the complete GT cloud; `{self.split}` split (never a test scene); "
             "per category the mean over its object views, Average = mean over categories.",
             "",
             _row(header),

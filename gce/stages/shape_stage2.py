@@ -4,8 +4,8 @@ Reads the stage-1 artifact (frozen c^k, V^k and the code table ā, s̄), trains
 :class:`~gce.tasks.shape_stage2.ShapeStage2Task` on the training scenes' observed partial
 clouds (``ShapeDataModule`` stage 2, the paper's rotation augmentation), writes the regressor
 artifact (:mod:`gce.shape_stage2_artifact`), then scores the reconstruction of every object
-view of the validation split (training instances in new views; never a test scene) side by
-side with the category prototype alone (:mod:`gce.shape_stage2_report`).
+view of the validation split (new views of training instances or validation-only instances;
+never a test scene) side by side with the category prototype alone (:mod:`gce.shape_stage2_report`).
 """
 
 from __future__ import annotations
