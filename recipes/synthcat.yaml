@@ -51,7 +51,7 @@ shape_stage2:
     sa_mlps: [[[16, 16, 32], [16, 16, 32]], [[32, 32, 64], [32, 32, 64]],
               [[64, 64, 128], [64, 64, 128]], [[64, 64, 128], [64, 64, 128]]]
     fp_mlps: [[64, 64], [128, 128], [128, 128], [256, 256]]
-  epochs: 20                       # paper: 30
+  epochs: 60                       # paper: 30 (4 instances per category need more passes)
   batch_size: 16
 
 pose:
