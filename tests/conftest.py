@@ -55,3 +55,38 @@ def synthcat_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
         objects_per_scene=(3, 4),
     )
     return root
+
+
+@pytest.fixture
+def fake_stage_recipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_registry):
+    """A recipe over the two counting fake stages (shape_stage1 -> pose) of helpers.fake_stages.
+
+    Returns:
+        ``(recipe path, data folder, run log)``: the fake stages append their name to the log
+        each time they run.
+    """
+    from gce import pipeline
+    from helpers import fake_stages
+
+    monkeypatch.setattr(
+        pipeline,
+        "STAGES",
+        {
+            "shape_stage1": "helpers.fake_stages:FakeStage1",
+            "pose": "helpers.fake_stages:FakePose",
+        },
+    )
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "a.txt").write_text("x")
+    monkeypatch.setitem(fake_stages.DATA, "root", data)
+    monkeypatch.setitem(fake_stages.DATA, "fail", set())
+    recipe = tmp_path / "fake.yaml"
+    recipe.write_text(
+        f"stages: [shape_stage1, pose]\npaths: {{runs: {tmp_path / 'runs'}}}\n"
+        "shape_stage1: {seed: 11}\n"
+        "pose:\n  seed: 5\n  image_encoder: {name: fake_points}\n"
+        "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
+        "  fusion: {name: fake_fusion}\n"
+    )
+    return recipe, data, tmp_path / "runs.log"

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from stages.test_pose_stage import TINY_POSE
 
 from gce.cli import main
 from gce.commands import export as export_command
 from gce.errors import UserError
 from gce.export import EXTRA_STATE_PROVIDERS, export_model, read_export, resolve_source
 from gce.predict import load_model
+from helpers.tiny_recipes import TINY_POSE
 
 
 @dataclasses.dataclass

@@ -13,31 +13,8 @@ from gce.recipe import load_recipe
 
 
 @pytest.fixture
-def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_registry):
-    from helpers import fake_stages
-
-    monkeypatch.setattr(
-        pipeline,
-        "STAGES",
-        {
-            "shape_stage1": "helpers.fake_stages:FakeStage1",
-            "pose": "helpers.fake_stages:FakePose",
-        },
-    )
-    data = tmp_path / "data"
-    data.mkdir()
-    (data / "a.txt").write_text("x")
-    monkeypatch.setitem(fake_stages.DATA, "root", data)
-    monkeypatch.setitem(fake_stages.DATA, "fail", set())
-    recipe = tmp_path / "r.yaml"
-    recipe.write_text(
-        f"stages: [shape_stage1, pose]\npaths: {{runs: {tmp_path / 'runs'}}}\n"
-        "shape_stage1: {seed: 11}\n"
-        "pose:\n  seed: 5\n  image_encoder: {name: fake_points}\n"
-        "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
-        "  fusion: {name: fake_fusion}\n"
-    )
-    return recipe, data, tmp_path / "runs.log"
+def setup(fake_stage_recipe):
+    return fake_stage_recipe
 
 
 def fit(recipe: Path, *overrides: str, only=(), force=False):

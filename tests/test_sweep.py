@@ -79,32 +79,9 @@ def test_point_names_are_file_safe_and_bounded() -> None:
 
 # ----------------------------------------------------------------------------- fake stages
 @pytest.fixture
-def fake_recipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_registry) -> Path:
+def fake_recipe(fake_stage_recipe) -> Path:
     """Two counting fake stages: shape_stage1 -> pose (the sweep's last stage)."""
-    from helpers import fake_stages
-
-    monkeypatch.setattr(
-        pipeline,
-        "STAGES",
-        {
-            "shape_stage1": "helpers.fake_stages:FakeStage1",
-            "pose": "helpers.fake_stages:FakePose",
-        },
-    )
-    data = tmp_path / "data"
-    data.mkdir()
-    (data / "a.txt").write_text("x")
-    monkeypatch.setitem(fake_stages.DATA, "root", data)
-    monkeypatch.setitem(fake_stages.DATA, "fail", set())
-    recipe = tmp_path / "fake.yaml"
-    recipe.write_text(
-        f"stages: [shape_stage1, pose]\npaths: {{runs: {tmp_path / 'runs'}}}\n"
-        "shape_stage1: {seed: 11}\n"
-        "pose:\n  seed: 5\n  image_encoder: {name: fake_points}\n"
-        "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
-        "  fusion: {name: fake_fusion}\n"
-    )
-    return recipe
+    return fake_stage_recipe[0]
 
 
 def stage_runs(recipe: Path) -> list[str]:
@@ -253,7 +230,7 @@ def test_real_sweep_runs_points_as_processes_resumes_and_compares(
 ) -> None:
     """Two `gce fit` processes: one tiny pose fit, one whose data root is missing (fails at
     run time, after validation). The rerun launches only the failed point."""
-    from stages.test_pose_stage import TINY_POSE
+    from helpers.tiny_recipes import TINY_POSE
 
     recipe = tmp_path / "tiny.yaml"
     recipe.write_text(TINY_POSE.format(runs=tmp_path / "runs", root=synthcat_root))

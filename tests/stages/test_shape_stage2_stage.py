@@ -14,6 +14,7 @@ from gce.recipe import load_recipe
 from gce.shape_bank import load_shape_bank
 from gce.shape_stage2_artifact import load_stage2_artifact
 from gce.stages.shape_stage2 import ShapeStage2Stage
+from helpers.tiny_recipes import TINY_NETWORK
 
 TINY_ENCODER = """
     name: pointnet2_msg
@@ -43,7 +44,8 @@ shape_stage2:
   batch_size: 4
 """
 
-POSE = """
+POSE = (
+    """
 pose:
   image_encoder: {{name: vit_demo, embed_dim: 24, depth: 1, num_heads: 2, image_size: 56}}
   observation_tokens: value
@@ -56,23 +58,12 @@ pose:
     num_heads: 2
     geometry_dim: 16
     geometry_encoder:{geometry}
-  network:
-    feature_dim: 32
-    image_feature_dim: 16
-    num_keypoints: 8
-    attention_ffn: 32
-    detector_blocks: 1
-    gafa_neighbours: [4]
-    nocs_hidden: 32
-    nocs_blocks: 1
-    nocs_bins: 16
-    reconstructor_hidden: 32
-    points_per_keypoint: 2
-    pose_hidden: 32
-    pose_bottleneck: 16
-  epochs: 1
+"""
+    + TINY_NETWORK
+    + """  epochs: 1
   checkpoint_every_n_epochs: null
 """
+)
 
 
 @pytest.fixture(scope="module")
