@@ -10,7 +10,9 @@ so an artifact is reused by every recipe and sweep point that would compute the 
 and changing a pose option never retrains the shape stages. An artifact is written into a
 temporary sibling directory and renamed into place only when complete: a directory under its
 final name is always whole, and a crashed run leaves only a ``.tmp-*`` directory that is
-never read (and is cleaned on the next write of the same artifact).
+never read (and is cleaned on the next write of the same artifact). The record
+``artifact.json``, whose presence is what :meth:`ArtifactStore.get` checks, is written last,
+and the renames run with SIGINT / SIGTERM held (:func:`gce.interrupt.deferred`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Any
 
 from gce import __version__
 from gce.errors import DataError
+from gce.interrupt import deferred
 
 MANIFEST_NAMES = ("manifest.json", "MANIFEST.json")
 """A data root holding one of these is fingerprinted by the manifest's content alone."""
@@ -164,13 +167,14 @@ class ArtifactStore:
                 **record,
             }
             (temporary / RECORD).write_text(json.dumps(_plain(full_record), indent=2))
-            if final.exists():
-                retired = final.parent / f".old-{digest}-{os.getpid()}"
-                final.rename(retired)
-                temporary.rename(final)
-                shutil.rmtree(retired, ignore_errors=True)
-            else:
-                temporary.rename(final)
+            with deferred():  # SIGINT / SIGTERM wait until the renames are done
+                if final.exists():
+                    retired = final.parent / f".old-{digest}-{os.getpid()}"
+                    final.rename(retired)
+                    temporary.rename(final)
+                    shutil.rmtree(retired, ignore_errors=True)
+                else:
+                    temporary.rename(final)
         except BaseException:
             shutil.rmtree(temporary, ignore_errors=True)
             raise

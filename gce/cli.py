@@ -5,7 +5,8 @@ a verb's module is imported only when that verb runs, so ``gce --help`` stays fa
 
 Exit codes: 0 success; 2 a user error (bad recipe, bad input file, unknown name: the message
 says what, where and how to fix it, with no traceback unless ``--debug``); 1 an internal
-error (a bug: the traceback is printed); 130 interrupted.
+error (a bug: the traceback is printed); 130 interrupted (``gce fit``: 130 on SIGINT, 143 on
+SIGTERM, resumable with ``--resume``; see docs/robustness.md).
 
 Tests and notebooks call :func:`main` in-process: ``gce.cli.main(["plugins"])``.
 """
@@ -34,6 +35,7 @@ class Verb:
 
 
 VERBS: dict[str, Verb] = {
+    "bench": Verb("gce.commands.bench", "speed, memory and FLOPs of the pose network"),
     "compare": Verb("gce.commands.compare", "one table of test metrics across runs or a sweep"),
     "config": Verb("gce.commands.config", "validate a recipe and print it fully resolved"),
     "evaluate": Verb(

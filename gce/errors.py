@@ -27,3 +27,7 @@ class PluginError(UserError):
 
 class DataError(UserError):
     """A dataset file or layout is missing or malformed."""
+
+
+class NonFiniteLossError(UserError, FloatingPointError):
+    """Training produced a NaN or infinite loss: the message names the step and the term."""

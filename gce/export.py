@@ -190,11 +190,28 @@ def build_from_recipe(loaded: Any) -> tuple[Any, list[str], list[int]]:
 
 
 def _load_state(network: Any, state: Mapping[str, Tensor], where: str) -> None:
+    """Load ``state`` into ``network``, naming the first parameter that does not fit.
+
+    Raises:
+        UserError: A parameter's shape differs, or names are missing or unexpected.
+    """
+    expected = network.state_dict()
+    for name, value in state.items():
+        if name in expected and tuple(expected[name].shape) != tuple(value.shape):
+            raise UserError(
+                f"{where}: the weights come from another configuration: parameter '{name}' is "
+                f"{tuple(value.shape)} in the file but {tuple(expected[name].shape)} in the "
+                "network the recipe builds. Pass the recipe the network was trained with (its "
+                "run directory's recipe.yaml)."
+            )
     missing, unexpected = network.load_state_dict(dict(state), strict=False)
     if missing or unexpected:
+        first = (missing or unexpected)[0]
         raise UserError(
-            f"{where}: the weights do not fit the recipe's network (missing: {missing[:5]}, "
-            f"unexpected: {unexpected[:5]}). Pass the recipe the network was trained with."
+            f"{where}: the weights come from another configuration: parameter '{first}' is "
+            f"{'missing from the file' if missing else 'not in the recipe network'} (missing: "
+            f"{missing[:5]}, unexpected: {unexpected[:5]}). Pass the recipe the network was "
+            "trained with (its run directory's recipe.yaml)."
         )
 
 

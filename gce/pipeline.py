@@ -10,13 +10,21 @@ when it runs. For each stage the pipeline
 3. otherwise creates the run directory ``<runs>/<recipe>/<stage>/<run-id>/`` holding the
    resolved recipe, seeds the stage with its own seed, and runs it into a temporary artifact
    directory that is renamed into the store when the stage returns.
+
+With ``resume`` (``gce fit --resume``) a stage without its artifact continues the newest run
+directory of the same artifact hash that holds ``checkpoints/last.ckpt`` (the epoch-boundary
+checkpoint: :attr:`StageContext.resume_from`, handed to ``Trainer.fit(ckpt_path=...)``). An
+:class:`~gce.interrupt.Interrupted` passing a stage is tagged with the stage and its run
+directory, for the message of ``gce fit``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as dt
 import importlib
+import json
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -24,6 +32,7 @@ from typing import Any, ClassVar
 
 from gce.artifacts import Artifact, ArtifactStore, artifact_hash, fingerprint_data
 from gce.errors import RecipeError, UserError
+from gce.interrupt import Interrupted
 from gce.recipe import LoadedRecipe
 from gce.recipe_schema import STAGE_NAMES
 
@@ -48,6 +57,8 @@ class StageContext:
         run_name: Name for loggers (recipe name + overrides).
         seed: The stage's seed.
         log: Prints one line to the console.
+        resume_from: The checkpoint to continue training from (``gce fit --resume``), or
+            None for a fresh run; stages pass it to ``Trainer.fit(ckpt_path=...)``.
     """
 
     loaded: LoadedRecipe
@@ -57,6 +68,7 @@ class StageContext:
     run_name: str
     seed: int
     log: Callable[[str], None]
+    resume_from: Path | None = None
 
 
 class Stage(ABC):
@@ -125,6 +137,12 @@ def stage_class(name: str) -> type[Stage]:
         )
     module, _, attribute = target.partition(":")
     return getattr(importlib.import_module(module), attribute)
+
+
+RUN_RECORD = "run.json"
+"""In every run directory: the stage and the full artifact hash it trains (for ``--resume``)."""
+LAST_CHECKPOINT = Path("checkpoints") / "last.ckpt"
+"""A run directory's epoch-boundary checkpoint (see :func:`gce.tasks.trainer.build_trainer`)."""
 
 
 def run_name(loaded: LoadedRecipe) -> str:
@@ -201,12 +219,35 @@ class Pipeline:
         """Return the stored artifact of stage ``name`` for this recipe, if it exists."""
         return self.store.get(name, self.artifact_hash(name))
 
-    def run(self, only: Sequence[str] = (), force: bool = False) -> list[StageResult]:
+    def resumable_run(self, name: str) -> Path | None:
+        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``."""
+        digest = self.artifact_hash(name)
+        stage_dir = self.runs_root / self.loaded.recipe.name / name
+        candidates = [*stage_dir.glob(f"*-{digest[:6]}"), *stage_dir.glob(f"*-{digest[:6]}-*")]
+        for run_dir in sorted(candidates, key=_started, reverse=True):
+            try:
+                record = json.loads((run_dir / RUN_RECORD).read_text())
+            except (OSError, ValueError):
+                continue
+            if (
+                record.get("hash") == digest
+                and not record.get("finished")
+                and (run_dir / LAST_CHECKPOINT).is_file()
+            ):
+                return run_dir
+        return None
+
+    def run(
+        self, only: Sequence[str] = (), force: bool = False, resume: bool = False
+    ) -> list[StageResult]:
         """Run the recipe's stages (or only the named ones) in pipeline order.
 
         Args:
             only: Stages to run; their inputs must already be in the store.
             force: Rerun stages whose artifact exists.
+            resume: Continue a stage from the ``last.ckpt`` of its newest unfinished run
+                directory (:meth:`resumable_run`) instead of starting it afresh (ignored
+                with ``force``).
 
         Raises:
             UserError: A named stage is not in the recipe, or an input artifact is missing.
@@ -219,10 +260,10 @@ class Pipeline:
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
         results = []
         for name in selected:
-            results.append(self._run_stage(name, force))
+            results.append(self._run_stage(name, force, resume))
         return results
 
-    def _run_stage(self, name: str, force: bool) -> StageResult:
+    def _run_stage(self, name: str, force: bool, resume: bool = False) -> StageResult:
         stage = self._stages[name]
         digest = self.artifact_hash(name)
         existing = self.store.get(name, digest)
@@ -232,9 +273,23 @@ class Pipeline:
             )
             return StageResult(name, existing, True, None)
         inputs = self.inputs(name)
-        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-        run_dir = self.runs_root / self.loaded.recipe.name / name / f"{stamp}-{digest[:6]}"
+        run_dir = None if force else self.resumable_run(name)
+        if run_dir is not None and resume:
+            resume_from = run_dir / LAST_CHECKPOINT
+            self.log(f"[{name}] resuming from {resume_from}")
+            _keep_metrics_log(run_dir)
+        else:
+            if run_dir is not None:
+                self.log(
+                    f"[{name}] {run_dir} holds an unfinished run of this artifact; --resume "
+                    "would continue it from its last checkpoint"
+                )
+            elif resume:
+                self.log(f"[{name}] no checkpoint of artifact {digest} to resume; starting it")
+            run_dir = _new_run_dir(self.runs_root / self.loaded.recipe.name / name, digest)
+            resume_from = None
         self.loaded.save(run_dir)
+        _write_run_record(run_dir, name, digest, finished=False)
         self.log(f"[{name}] running: artifact {digest}, logs in {run_dir}")
         record = {
             "recipe": str(self.loaded.source),
@@ -245,18 +300,57 @@ class Pipeline:
         }
         seed = stage.seed()
         _seed_everything(seed)
-        with self.store.write(name, digest, record) as tmp:
-            extra = stage.run(
-                StageContext(
+        try:
+            with self.store.write(name, digest, record) as tmp:
+                context = StageContext(
                     self.loaded, tmp, inputs, run_dir, run_name(self.loaded), seed, self.log
                 )
-            )
-            if extra:
-                record.update(extra)
+                extra = stage.run(dataclasses.replace(context, resume_from=resume_from))
+                if extra:
+                    record.update(extra)
+        except Interrupted as interrupted:
+            interrupted.stage, interrupted.run_dir = name, run_dir
+            raise
         artifact = self.store.get(name, digest)
         assert artifact is not None
+        _write_run_record(run_dir, name, digest, finished=True)
         self.log(f"[{name}] done: {artifact.path}")
         return StageResult(name, artifact, False, run_dir)
+
+
+def _new_run_dir(stage_dir: Path, digest: str) -> Path:
+    """Create ``<stamp>-<hash[:6]>`` (``-2``, ``-3``... when a run started in the same second)."""
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    base, count = f"{stamp}-{digest[:6]}", 1
+    while True:
+        run_dir = stage_dir / (base if count == 1 else f"{base}-{count}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            count += 1
+
+
+def _started(run_dir: Path) -> tuple[str, int]:
+    """Sort key of run directories: start stamp, then the same-second counter."""
+    parts = run_dir.name.split("-")  # <date>-<time>-<hash[:6]>[-<counter>]
+    counter = int(parts[3]) if len(parts) > 3 and parts[3].isdigit() else 1
+    return "-".join(parts[:2]), counter
+
+
+def _keep_metrics_log(run_dir: Path) -> None:
+    """Keep the interrupted part's ``metrics.csv`` (Lightning's CSV logger deletes it)."""
+    log = run_dir / "metrics.csv"
+    if log.is_file():
+        parts = len(list(run_dir.glob("metrics-part*.csv")))
+        with contextlib.suppress(FileNotFoundError):  # another DDP rank was first
+            log.rename(run_dir / f"metrics-part{parts + 1}.csv")
+
+
+def _write_run_record(run_dir: Path, stage: str, digest: str, finished: bool) -> None:
+    record = {"stage": stage, "hash": digest, "finished": finished}
+    (run_dir / RUN_RECORD).write_text(json.dumps(record))
 
 
 def _seed_everything(seed: int) -> None:

@@ -164,7 +164,8 @@ class PoseModel:
         """
         if name not in self.categories:
             raise UserError(
-                f"{where}: category {name!r} is not one of this model's classes {self.categories}."
+                f"{where}: category {name!r} is not one of this model's classes "
+                f"{self.categories}; name one of them, or use a model trained on that class."
             )
         return self.categories.index(name)
 
@@ -186,7 +187,7 @@ class PoseModel:
             ``(samples, category names, instance ids)``, one entry per object.
         """
         from gce.data.depth_fill import fill_missing
-        from gce.data.records import FrameRecord, InstanceLabel
+        from gce.data.records import FrameRecord, InstanceLabel, check_intrinsics_fit
         from gce.data.sample import LoadedFrame, build_sample
 
         rgb = np.asarray(rgb)
@@ -207,6 +208,7 @@ class PoseModel:
         class_ids = [
             self.category_id(c, f"{name} (object {i})") for c, i in zip(names, ids, strict=True)
         ]
+        check_intrinsics_fit(intrinsics, shape, f"{name} (intrinsics)")
         config = self.sample_config
         record = FrameRecord(
             key=name,

@@ -63,7 +63,7 @@ class ComponentSpec:
 
     def build(self, registry: Registry | None = None) -> Any:
         """Instantiate the component."""
-        return self.build_class(registry)(self.config)
+        return (registry or get_registry()).instantiate(self.group, self.name, self.config)
 
 
 @dataclasses.dataclass

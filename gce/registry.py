@@ -27,7 +27,7 @@ from collections.abc import Iterable, Mapping
 from importlib import metadata
 from typing import Any
 
-from gce.errors import PluginError
+from gce.errors import PluginError, UserError
 
 GROUPS: dict[str, str] = {
     "gce.encoders": "image and point feature extractors",
@@ -206,6 +206,33 @@ class Registry:
             )
         self._loaded[key] = target
         return target
+
+    def instantiate(self, group: str, name: str, config: Any) -> Any:
+        """Build the component ``name`` of ``group`` from its validated ``config``.
+
+        A third-party plugin whose constructor raises (anything but a
+        :class:`~gce.errors.UserError`, which already says what to fix) is reported as a
+        :class:`PluginError` naming the plugin and its distribution; a built-in component's
+        failure is a bug in gce and propagates unchanged.
+
+        Raises:
+            PluginError: The name is unknown, its module fails to import, or a third-party
+                constructor raised.
+        """
+        target = self.get(group, name)
+        info = self._entry(group, name).info
+        try:
+            return target(config)
+        except Exception as error:
+            if info.distribution == BUILTIN_DISTRIBUTION or isinstance(error, UserError):
+                raise
+            raise PluginError(
+                f"plugin '{name}' (group '{group}') from distribution '{info.distribution}' "
+                f"{info.version} failed while building ({info.target}): "
+                f"{type(error).__name__}: {error}. Its recipe parameters validated, so the fault "
+                "is in the plugin or its environment: upgrade or reinstall that distribution, "
+                "or choose another component in the recipe (`gce plugins` lists them)."
+            ) from error
 
     def validate(self, group: str, node: Mapping[str, Any], path: str = "") -> Any:
         """Validate a component node ``{name: ..., **params}`` and return its config instance.

@@ -183,7 +183,8 @@ def _as_json(prediction: dict[str, Any]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Predict every frame; write ``poses.json`` and ``overlay.png`` per frame."""
-    from gce.data.records import read_rgb
+    from gce.data.records import check_intrinsics_fit, read_rgb
+    from gce.geometry.camera import Intrinsics
     from gce.predict import load_model
     from gce.viz import draw_prediction_overlay
 
@@ -206,10 +207,14 @@ def run(args: argparse.Namespace) -> int:
         depth = read_depth(depth_path)
         shape = rgb.shape[:2]
         _check_size(shape, rgb_path, depth_path, depth)
+        check_intrinsics_fit(
+            Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})"
+        )
         if not (np.nan_to_num(depth) > 0).any():
             raise UserError(
-                f"{depth_path}: every depth value is zero; this frame has no depth to lift the "
-                "objects into 3D (a 16-bit PNG in millimetres, or set --depth-scale)."
+                f"{depth_path}: every depth value is zero or not a number; this frame has no "
+                "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
+                "--depth-scale, or a float .npy in metres)."
             )
         if args.mask:
             mask = read_binary_mask(mask_path)

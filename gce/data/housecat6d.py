@@ -77,6 +77,23 @@ def read_intrinsics(path: Path) -> Intrinsics:
     return Intrinsics.from_matrix(values.reshape(3, 3))
 
 
+def _entry(labels: dict, key: str, i: int, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    """Object ``i`` of label array ``key`` as float32 of ``shape``.
+
+    Raises:
+        DataError: The entry does not hold ``prod(shape)`` numbers.
+    """
+    try:
+        value = np.asarray(labels[key][i], dtype=np.float32)
+        return value.reshape(shape)
+    except (TypeError, ValueError):
+        found = np.shape(labels[key][i])
+        raise DataError(
+            f"{path}: '{key}' of object {i} has shape {found}, expected {shape} (see "
+            "docs/datasets.md). Fix the label file, or run `gce data check` on the root."
+        ) from None
+
+
 class HouseCat6D(DatasetReader):
     """HouseCat6D reader (real release, and SynthCat which is written in the same layout).
 
@@ -180,7 +197,10 @@ class HouseCat6D(DatasetReader):
         n = len(labels["instance_ids"])
         if any(len(labels[k]) != n for k in _LABEL_KEYS):
             lengths = {k: len(labels[k]) for k in _LABEL_KEYS}
-            raise DataError(f"{path}: label arrays differ in length: {lengths}.")
+            raise DataError(
+                f"{path}: label arrays differ in length: {lengths}; every key holds one entry "
+                "per object. Re-generate the label file, or run `gce data check` on the root."
+            )
         model_list = labels.get("model_list")
         meta = None if model_list is not None else self.meta(scene)
         instances = []
@@ -197,15 +217,20 @@ class HouseCat6D(DatasetReader):
                 )
             class_id = int(labels["class_ids"][i])
             if not 1 <= class_id <= len(self.categories):
-                raise DataError(f"{path}: class id {class_id} is outside 1..10.")
+                count = len(self.categories)
+                raise DataError(
+                    f"{path}: class id {class_id} of object {i} is outside 1..{count} "
+                    f"('class_ids' are 1-based: {', '.join(self.categories)}). Fix the label "
+                    "file, or run `gce data check` on the root to list every bad label."
+                )
             instances.append(
                 InstanceLabel(
                     mask_value=instance_id,
                     category=class_id - 1,
-                    bbox=tuple(int(x) for x in np.asarray(labels["bboxes"][i]).reshape(4)),
-                    rotation=np.asarray(labels["rotations"][i], dtype=np.float32).reshape(3, 3),
-                    translation=np.asarray(labels["translations"][i], dtype=np.float32).reshape(3),
-                    size=np.asarray(labels["gt_scales"][i], dtype=np.float32).reshape(3),
+                    bbox=tuple(int(x) for x in _entry(labels, "bboxes", i, (4,), path)),
+                    rotation=_entry(labels, "rotations", i, (3, 3), path),
+                    translation=_entry(labels, "translations", i, (3,), path),
+                    size=_entry(labels, "gt_scales", i, (3,), path),
                     model_id=model_id,
                     gt_index=i,
                 )

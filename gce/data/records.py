@@ -22,6 +22,7 @@ from gce.geometry.camera import Intrinsics
 __all__ = [
     "FrameRecord",
     "InstanceLabel",
+    "check_intrinsics_fit",
     "layout_error",
     "read_depth_mm",
     "read_extra",
@@ -110,6 +111,25 @@ def layout_error(expected: Path | str, what: str, fmt: str) -> DataError:
         f"{expected}: expected {what}, but it is missing. Check that the dataset root points "
         f"at the {fmt} layout described in docs/datasets.md, and run "
         f"`gce data check <root> --format {fmt}` to list everything that is missing."
+    )
+
+
+def check_intrinsics_fit(intrinsics: Intrinsics, shape: tuple[int, ...], where: str) -> None:
+    """Refuse intrinsics whose principal point lies outside an ``(H, W)`` image.
+
+    Intrinsics of another resolution (a full-size K with resized images, or the reverse)
+    back-project every pixel to the wrong ray without any other symptom.
+
+    Raises:
+        DataError: ``cx`` is not inside ``(0, W)`` or ``cy`` not inside ``(0, H)``.
+    """
+    height, width = int(shape[0]), int(shape[1])
+    if 0.0 < intrinsics.cx < width and 0.0 < intrinsics.cy < height:
+        return
+    raise DataError(
+        f"{where}: the principal point (cx, cy) = ({intrinsics.cx:g}, {intrinsics.cy:g}) lies "
+        f"outside the {width}x{height} image, so the intrinsics belong to another image size. "
+        "Use the camera matrix of this resolution (fx, fy, cx, cy scale with the resize factor)."
     )
 
 

@@ -68,6 +68,7 @@ from gce.data.depth_fill import fill_missing
 from gce.data.records import (
     FrameRecord,
     InstanceLabel,
+    check_intrinsics_fit,
     read_depth_mm,
     read_extra,
     read_mask,
@@ -175,7 +176,8 @@ def load_frame(record: FrameRecord, config: SampleConfig) -> LoadedFrame:
     """Read a frame's colour, depth (hole-filled), mask and extra maps.
 
     Raises:
-        DataError: A file is missing or unreadable, or the images disagree in size.
+        DataError: A file is missing or unreadable, the images disagree in size, or the
+            intrinsics do not fit the image size.
     """
     rgb = read_rgb(record.rgb_path)
     depth = read_depth_mm(record.depth_path)
@@ -195,6 +197,7 @@ def load_frame(record: FrameRecord, config: SampleConfig) -> LoadedFrame:
         if name in config.extra_channels
     }
     shape = rgb.shape[:2]
+    check_intrinsics_fit(record.intrinsics, shape, f"{record.key} ({record.rgb_path})")
     for name, image in (("depth", depth), ("mask", mask), *extras.items()):
         if image.shape[:2] != shape:
             raise DataError(

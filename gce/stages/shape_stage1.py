@@ -74,7 +74,7 @@ class ShapeStage1Stage(Stage):
         trainer = build_trainer(
             self.loaded, self.name, context.run_dir, context.run_name, section.epochs
         )
-        trainer.fit(task, datamodule=datamodule)
+        trainer.fit(task, datamodule=datamodule, ckpt_path=context.resume_from)
         task.measure(datamodule.train_dataloader())
         save_stage1_artifact(context.artifact_dir, task.to_artifact())
         report = reconstruction_report(load_stage1_artifact(context.artifact_dir))

@@ -42,6 +42,7 @@ from gce.models.shape_model import (
 )
 from gce.shape_artifact import InstanceCode, Stage1Artifact
 from gce.stage_configs import ShapeStage1Config as Config
+from gce.tasks.numerics import check_training_loss
 
 __all__ = ["Config", "ShapeStage1Task"]
 
@@ -212,11 +213,13 @@ class ShapeStage1Task(pl.LightningModule):
         codes, raw_scale = self.codes(index)
         reconstruction = self.model(category, codes, self.model.scale(raw_scale))
         chamfer = chamfer_distance(reconstruction, points, reduction="none")
-        loss = chamfer.mean()
+        terms = {"chamfer": chamfer.mean()}
         if self.config.code_regularisation > 0:
             active = torch.arange(self.config.num_basis, device=codes.device)
             mask = (active < self.model.active_basis[category].unsqueeze(1)).to(codes.dtype)
-            loss = loss + self.config.code_regularisation * (codes * mask).pow(2).mean()
+            terms["code_l2"] = self.config.code_regularisation * (codes * mask).pow(2).mean()
+        check_training_loss(self, terms, batch_idx)
+        loss = terms["chamfer"] + terms["code_l2"] if "code_l2" in terms else terms["chamfer"]
         detached = chamfer.detach().double()
         ones = torch.ones_like(detached)
         self._accumulators = [t.to(detached.device) for t in self._accumulators]

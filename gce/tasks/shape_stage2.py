@@ -37,6 +37,7 @@ from gce.geometry.chamfer import chamfer_distance
 from gce.models.shape_regressor import ShapeRegressor
 from gce.shape_artifact import Stage1Artifact
 from gce.stage_configs import ShapeStage2Config as Config
+from gce.tasks.numerics import check_training_loss
 
 __all__ = ["Config", "ShapeStage2Task", "centred_points"]
 
@@ -126,6 +127,7 @@ class ShapeStage2Task(pl.LightningModule):
         if "points" not in batch:
             return None
         out = self.losses(batch)
+        check_training_loss(self, out, batch_idx)
         size = len(batch["points"])
         self.log("train/loss", out["loss"], on_step=False, on_epoch=True, batch_size=size)
         self.log("train/chamfer", out["chamfer"].mean(), on_epoch=True, batch_size=size)
