@@ -114,19 +114,28 @@ class InstanceMesh:
 
 
 def reader_has_meshes(reader: Any) -> bool:
-    """Whether a dataset reader gives CAD meshes (``model_mesh`` or ``model_path``)."""
+    """Whether a dataset reader gives CAD meshes (``model_mesh`` or ``model_path``).
+
+    A reader whose meshes are an optional download (NOCS) says so with ``has_meshes()``.
+    """
+    has_meshes = getattr(reader, "has_meshes", None)
+    if callable(has_meshes):
+        return bool(has_meshes())
     return callable(getattr(reader, "model_mesh", None)) or callable(
         getattr(reader, "model_path", None)
     )
 
 
 def no_meshes_error(reader: Any) -> DataError:
-    """The error for a reader without meshes (NOCS: the pickles hold point clouds only)."""
+    """The error for a reader without meshes (e.g. NOCS with the model pickles only)."""
     name = getattr(reader, "format", type(reader).__name__)
+    where = f" at {reader.root}" if getattr(reader, "root", None) is not None else ""
     return DataError(
-        f"the {name} dataset reader gives no CAD meshes, and semantic prototypes render "
-        "meshes (paper §3.2). Use a HouseCat6D or SynthCat dataset for the prototypes stage, "
-        "or drop 'prototypes' (and the semantic prior) from the recipe's stages."
+        f"the {name} dataset{where} gives no CAD meshes, and semantic prototypes render "
+        "meshes (paper §3.2). For NOCS unpack the obj_models download (the mesh folders "
+        "real_train/, train/, ...) under the dataset root (docs/datasets.md); otherwise use a "
+        "HouseCat6D or SynthCat dataset for the prototypes stage, or drop 'prototypes' (and "
+        "the semantic prior) from the recipe's stages."
     )
 
 
@@ -149,7 +158,7 @@ def load_instance_mesh(reader: Any, model_id: str, category: int, frame: str) ->
         frame: The stage-1 artifact's frame, ``nocs`` or ``metric``.
 
     Raises:
-        DataError: The reader has no meshes (NOCS ships point clouds only), or the mesh or
+        DataError: The reader has no meshes (NOCS without its mesh download), or the mesh or
             its part file is unreadable.
     """
     from gce.data.models import load_mesh

@@ -10,6 +10,8 @@
       real/train_list.txt, real/test_list.txt          lines "test/scene_1/0000"
       obj_models/{camera_train,camera_val,real_train,real_test}.pkl   {model_id: (1024,3)}
       obj_models/mug_meta.pkl                          {model_id: [shift (3,), scale]}
+      obj_models/{real_train,real_test}/<model_id>.{obj,txt}   REAL meshes (metric) + extents
+      obj_models/{train,val}/<synset>/<model_id>/model.obj     CAMERA meshes (prototypes stage)
       segmentation_results/{REAL275,CAMERA25}/results_*.pkl   test-time Mask R-CNN masks
 
 Splits: ``train`` = ``<source>/train_list.txt``; ``test`` = REAL275 (real/test) or CAMERA25
@@ -47,9 +49,11 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
+import trimesh
 
 from gce import safe_pickle
 from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
+from gce.data.models import load_mesh
 from gce.data.reader import DatasetReader
 from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
 from gce.errors import DataError, UserError
@@ -232,8 +236,28 @@ class NOCS(DatasetReader):
         path = self.label_path(record)
         if not path.is_file():
             raise layout_error(path, "the frame's label pickle", self.format)
-        record.gt = record.instances = self.parse_labels(safe_pickle.load(path), path, record.split)
+        labels = safe_pickle.load(path)
+        record.gt = record.instances = self.parse_labels(labels, path, record.split)
+        record.handle_visibility = self.handle_visibility(labels, path, len(record.gt))
         return record
+
+    @staticmethod
+    def handle_visibility(labels: Any, path: Path, count: int) -> list[int]:
+        """Per-GT mug handle visibility of a ``_label.pkl`` (ones when the key is absent).
+
+        SPD/DPDN test labels copy ``handle_visibility`` from the NOCS results; training labels
+        have none (every handle counts as visible there, datasets-and-eval §2.3).
+        """
+        values = labels.get("handle_visibility") if isinstance(labels, dict) else None
+        if values is None:
+            return [1] * count
+        flat = [int(v) for v in np.asarray(values).reshape(-1)]
+        if len(flat) != count:
+            raise DataError(
+                f"{path}: handle_visibility has {len(flat)} values for {count} instances; "
+                "re-run the SPD/DPDN preprocessing of this frame."
+            )
+        return flat
 
     def parse_labels(self, labels: Any, path: Path, split: str) -> list[InstanceLabel]:
         """Turn a ``_label.pkl`` dict into instances (metric size, mug frame converted)."""
@@ -347,6 +371,73 @@ class NOCS(DatasetReader):
         if model_id not in models:
             raise DataError(f"model {model_id} is in no obj_models/*.pkl (see docs/datasets.md).")
         return self._stored_to_frame(np.asarray(models[model_id], dtype=np.float32), model_id)
+
+    def has_meshes(self) -> bool:
+        """Whether the ``obj_models`` mesh folders (not only the pickles) are present."""
+        models = self.root / "obj_models"
+        return any((models / d).is_dir() for d in ("real_train", "real_test", "train", "val"))
+
+    def mesh_path(self, model_id: str) -> Path:
+        """The CAD mesh of a model in the NOCS ``obj_models`` download.
+
+        REAL: ``obj_models/{real_train,real_test}/<model_id>.obj`` (metric, extents in the
+        sibling ``<model_id>.txt``); CAMERA:
+        ``obj_models/{train,val}/<synset>/<model_id>/model.obj``.
+
+        Raises:
+            DataError: No mesh of that model is there.
+        """
+        models = self.root / "obj_models"
+        candidates = [models / subset / f"{model_id}.obj" for subset in ("real_train", "real_test")]
+        candidates += [
+            models / subset / synset / model_id / "model.obj"
+            for subset in ("train", "val")
+            for synset in _SYNSETS
+        ]
+        for path in candidates:
+            if path.is_file():
+                return path
+        raise DataError(
+            f"no CAD mesh of model {model_id} under {models}: expected "
+            f"real_train/{model_id}.obj (REAL) or train/<synset>/{model_id}/model.obj (CAMERA). "
+            "The prototypes stage renders the meshes of the NOCS obj_models download; unpack it "
+            "under the dataset root (docs/datasets.md)."
+        )
+
+    def model_mesh(self, model_id: str) -> trimesh.Trimesh:
+        """The model's CAD mesh in the frame of its model cloud (:meth:`model_cloud`).
+
+        As SPD's ``shape_data.py`` builds the clouds: REAL meshes are divided by the norm of
+        their ``<model_id>.txt`` extents, CAMERA meshes get z negated (the face winding is
+        reversed so normals stay outward); mugs then move into SPD's frame
+        ``s0·(p + T0)`` when ``mug_frame`` is ``spd``.
+
+        Raises:
+            DataError: The mesh, its extents file or the mug's ``mug_meta`` entry is missing.
+        """
+        path = self.mesh_path(model_id)
+        mesh = load_mesh(path)
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces)
+        if path.name == "model.obj":  # CAMERA: ShapeNet models, NOCS-normalised, z flipped
+            vertices = vertices * np.array([1.0, 1.0, -1.0])
+            faces = faces[:, ::-1]
+        else:  # REAL: metric scans
+            extents_file = path.with_suffix(".txt")
+            if not extents_file.is_file():
+                raise layout_error(extents_file, "the model's metric extents", self.format)
+            try:
+                extents = np.loadtxt(extents_file, dtype=np.float64).reshape(-1)
+            except ValueError as error:
+                raise DataError(f"{extents_file}: cannot read 3 extents ({error}).") from error
+            norm = float(np.linalg.norm(extents))
+            if extents.shape != (3,) or not np.isfinite(norm) or norm <= 0:
+                raise DataError(f"{extents_file}: expected 3 positive extents, got {extents}.")
+            vertices = vertices / norm
+        if self.mug_frame == "spd" and self._model_category(model_id) == MUG:
+            shift, s0 = self._mug_shift(model_id)
+            vertices = s0 * (vertices + shift)
+        return trimesh.Trimesh(vertices, faces, visual=mesh.visual, process=False)
 
     def model_size(self, model_id: str) -> np.ndarray:
         """``2·max|points|`` of the model cloud (SPD's test ``size``), NOCS units."""

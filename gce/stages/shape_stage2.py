@@ -186,10 +186,19 @@ class ShapeStage2Stage(Stage):
             registry,
         )
         task = ShapeStage2Task(section, regressor, stage1, targets)
+        # per-category encoders: a batch leaves some unused (DDP must look for them), and each
+        # process runs another set, so synchronised BatchNorm would pair mismatched layers
+        per_category = not section.shared_encoder
         trainer = build_trainer(
-            self.loaded, self.name, context.run_dir, context.run_name, section.epochs
+            self.loaded,
+            self.name,
+            context.run_dir,
+            context.run_name,
+            section.epochs,
+            find_unused_parameters=per_category,
+            **({"sync_batchnorm": False} if per_category else {}),
         )
-        trainer.fit(task, datamodule=datamodule)
+        trainer.fit(task, datamodule=datamodule, ckpt_path=context.resume_from)
         config = json.loads(canonical_json(section))
         config["encoder"] = node
         save_stage2_artifact(

@@ -28,8 +28,9 @@ from gce.data.augment import pose_to_camera
 from gce.metrics.posemap import PoseMAP
 from gce.metrics.results_io import write_result
 from gce.models.gce_pose import GCEPoseNet, NetworkOutput
-from gce.models.losses import PoseLoss, PosePrediction, PoseTarget, check_finite
+from gce.models.losses import PoseLoss, PosePrediction, PoseTarget
 from gce.recipe_schema import OptimizerConfig
+from gce.tasks.numerics import check_training_loss
 
 
 def to_camera_points(points: Tensor, batch: dict[str, Any]) -> Tensor:
@@ -116,13 +117,7 @@ class PoseTask(pl.LightningModule):
         """One optimiser step on the paper's (or AG-Pose's) loss."""
         _, prediction = self.predict_batch(batch)
         terms = self.loss(prediction, self.target(batch))
-        try:
-            check_finite(terms)
-        except FloatingPointError as error:
-            raise FloatingPointError(
-                f"training stopped at global step {self.global_step} (epoch {self.current_epoch}, "
-                f"batch {batch_idx}): {error}. Lower the learning rate or check the batch's data."
-            ) from error
+        check_training_loss(self, terms, batch_idx)
         batch_size = batch["points"].shape[0]
         self.log_dict(
             {f"train/{k}": v.detach() for k, v in terms.items()},
@@ -189,7 +184,13 @@ class PoseTask(pl.LightningModule):
             by_image[record["key"]].append(record)
         results = []
         for key in sorted(by_image):
-            results.append((key, image_result(dataset.frame_ground_truth(key), by_image[key])))
+            visibility = getattr(dataset, "frame_handle_visibility", None)
+            result = image_result(
+                dataset.frame_ground_truth(key),
+                by_image[key],
+                visibility(key) if visibility is not None else None,
+            )
+            results.append((key, result))
         return results
 
     def on_validation_epoch_end(self) -> None:
@@ -250,7 +251,11 @@ class PoseTask(pl.LightningModule):
         )
 
 
-def image_result(ground_truth: list[Any], predictions: list[dict[str, Any]]) -> dict[str, Any]:
+def image_result(
+    ground_truth: list[Any],
+    predictions: list[dict[str, Any]],
+    handle_visibility: list[int] | None = None,
+) -> dict[str, Any]:
     """One image's standard result dict (class ids 1-based, 0 is background).
 
     Args:
@@ -258,7 +263,14 @@ def image_result(ground_truth: list[Any], predictions: list[dict[str, Any]]) -> 
             objects too small to predict (they count as misses).
         predictions: Camera-frame predictions with ``category``, ``score``, ``rotation``,
             ``translation``, ``size``.
+        handle_visibility: Per-GT mug handle visibility (NOCS; None: all visible).
     """
+    if handle_visibility is None:
+        handle_visibility = [1] * len(ground_truth)
+    if len(handle_visibility) != len(ground_truth):
+        raise ValueError(
+            f"{len(handle_visibility)} handle visibilities for {len(ground_truth)} GT objects"
+        )
     gt_rt, gt_scales = (
         zip(
             *(
@@ -286,7 +298,7 @@ def image_result(ground_truth: list[Any], predictions: list[dict[str, Any]]) -> 
         "gt_class_ids": np.array([g.category + 1 for g in ground_truth], dtype=np.int32),
         "gt_RTs": np.array(gt_rt, dtype=np.float64).reshape(-1, 4, 4),
         "gt_scales": np.array(gt_scales, dtype=np.float64).reshape(-1, 3),
-        "gt_handle_visibility": np.ones(len(ground_truth), dtype=np.int32),
+        "gt_handle_visibility": np.array(handle_visibility, dtype=np.int32),
         "pred_class_ids": np.array([p["category"] + 1 for p in predictions], dtype=np.int32),
         "pred_RTs": np.array(pred_rt, dtype=np.float64).reshape(-1, 4, 4),
         "pred_scales": np.array(pred_scales, dtype=np.float64).reshape(-1, 3),

@@ -3,7 +3,9 @@
 Scaling out is configuration of Lightning's own strategies (``ddp``, ``ddp_spawn``, SLURM,
 torchrun) — the recipes in ``recipes/trainer/`` are presets of this section — never code of
 ours. Every run writes ``last.ckpt`` (plus periodic checkpoints when asked) and a CSV log into
-its run directory; wandb joins when the recipe's tracking says so.
+its run directory; wandb joins when the recipe's tracking says so. Training runs reseed the
+global generators per epoch and report interrupts (:mod:`gce.tasks.resume`), so
+``gce fit --resume`` continues from ``last.ckpt`` exactly.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from gce.recipe import LoadedRecipe
+from gce.tasks.layer_sync import layer_sync_for
+from gce.tasks.resume import EpochSeed, InterruptReport
 from gce.tracking import make_loggers
 
 
@@ -28,6 +32,7 @@ def build_trainer(
     callbacks: Sequence[Callback] = (),
     checkpoint_every_n_epochs: int | None = None,
     checkpoints: bool = True,
+    find_unused_parameters: bool = False,
     **overrides: Any,
 ) -> pl.Trainer:
     """Return a Trainer configured by the recipe for one stage run.
@@ -41,15 +46,24 @@ def build_trainer(
         callbacks: Extra callbacks.
         checkpoint_every_n_epochs: Also keep a checkpoint every n epochs (None: last only).
         checkpoints: Write checkpoints at all (off for evaluation-only runs).
+        find_unused_parameters: The model may leave parameters unused in a step (per-category
+            encoders): a ``ddp``/``ddp_spawn`` strategy becomes Lightning's
+            ``*_find_unused_parameters_true`` variant.
         **overrides: Trainer arguments that win over the recipe (e.g. ``devices=1`` for a
             single-device test run).
     """
     config = loaded.recipe.trainer
     savers: list[Callback] = []
     if checkpoints:
+        # last.ckpt after every epoch, replaced atomically (Lightning >= 2.6 writes save_last
+        # only when a top-k checkpoint was saved, so it is the top-1 file under that name)
         savers.append(
             ModelCheckpoint(
-                dirpath=run_dir / "checkpoints", save_last=True, save_top_k=0, every_n_epochs=1
+                dirpath=run_dir / "checkpoints",
+                filename="last",
+                save_top_k=1,
+                every_n_epochs=1,
+                enable_version_counter=False,
             )
         )
     if checkpoints and checkpoint_every_n_epochs:
@@ -63,14 +77,21 @@ def build_trainer(
             )
         )
     all_callbacks: list[Callback] = [*savers, *callbacks]
+    if checkpoints:  # exact `gce fit --resume`; the pipeline has seeded torch with the stage seed
+        import torch
+
+        all_callbacks += [EpochSeed(torch.initial_seed()), InterruptReport()]
     if config.enable_progress_bar:
         from lightning.pytorch.callbacks import RichProgressBar
 
         all_callbacks.append(RichProgressBar(leave=True))
+    strategy = config.strategy
+    if find_unused_parameters and strategy in _FIND_UNUSED:
+        strategy = f"{strategy}_find_unused_parameters_true"
     arguments: dict[str, Any] = {
         "accelerator": config.accelerator,
         "devices": config.devices,
-        "strategy": config.strategy,
+        "strategy": strategy,
         "num_nodes": config.num_nodes,
         "precision": config.precision,
         "sync_batchnorm": config.sync_batchnorm,
@@ -92,4 +113,23 @@ def build_trainer(
     if config.limit_val_batches is not None:
         arguments["limit_val_batches"] = config.limit_val_batches
     arguments.update(overrides)
+    if arguments["sync_batchnorm"]:
+        # torch's SyncBatchNorm is GPU-only; CPU (gloo) processes sync with our plugin
+        plugin = layer_sync_for(_resolved_accelerator(str(arguments["accelerator"])))
+        if plugin is not None:
+            arguments["sync_batchnorm"] = False
+            arguments["plugins"] = [*arguments.get("plugins", []), plugin]
     return pl.Trainer(**arguments)
+
+
+_FIND_UNUSED = ("ddp", "ddp_spawn", "ddp_fork", "ddp_notebook")
+"""Strategies Lightning registers with a ``_find_unused_parameters_true`` variant."""
+
+
+def _resolved_accelerator(accelerator: str) -> str:
+    """``auto`` resolved for the BatchNorm choice: ``gpu`` when CUDA is available, else ``cpu``."""
+    if accelerator != "auto":
+        return accelerator
+    import torch
+
+    return "gpu" if torch.cuda.is_available() else "cpu"
