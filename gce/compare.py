@@ -89,12 +89,19 @@ def _overrides(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
-def read_run(path: str | Path, seed_keys: Sequence[str] | None = None) -> RunMetrics:
+def read_run(
+    path: str | Path,
+    seed_keys: Sequence[str] | None = None,
+    overrides: Sequence[str] | None = None,
+) -> RunMetrics:
     """Read one finished artifact directory.
 
     Args:
         path: Directory with ``artifact.json`` and ``metrics.json``.
         seed_keys: Override keys that are seeds (default ``seed`` and ``<stage>.seed``).
+        overrides: The overrides to label the run with instead of those recorded in the
+            artifact (a sweep's point reusing an artifact another sweep trained is labelled by
+            its own grid values).
 
     Raises:
         UserError: A file is missing or malformed.
@@ -113,7 +120,8 @@ def read_run(path: str | Path, seed_keys: Sequence[str] | None = None) -> RunMet
     try:
         stage = record["stage"]
         keys = tuple(seed_keys) if seed_keys else ("seed", f"{stage}.seed")
-        overrides = _overrides(record.get("overrides", []))
+        given = record.get("overrides", []) if overrides is None else overrides
+        overrides = _overrides(given)
         seed = next((overrides[k] for k in reversed(keys) if k in overrides), None)
         if seed is None:
             seed = (record.get("config") or {}).get("seed")
@@ -165,7 +173,10 @@ def _from_sweep(path: Path) -> list[RunMetrics]:
     for point in state.get("points", []):
         artifact = point.get("artifacts", {}).get(stage)
         if point.get("status") == "done" and artifact and _is_run(Path(artifact["path"])):
-            runs.append(read_run(artifact["path"], keys))
+            given = point.get("overrides")
+            if given is not None:  # the sweep's own view: its fixed overrides, then the point's
+                given = [*state.get("grid", {}).get("fixed", []), *given]
+            runs.append(read_run(artifact["path"], keys, given))
     if not runs:
         counts: dict[str, int] = {}
         for point in state.get("points", []):

@@ -148,6 +148,8 @@ class PoseConfig:
         steps_per_epoch: Optimiser steps per epoch (REAL275: 4,000); None = one pass over the
             training images, one random instance each (HouseCat6D).
         checkpoint_every_n_epochs: Keep a checkpoint every n epochs besides ``last.ckpt``.
+        val_every_n_epochs: Validate every n epochs (Lightning's ``check_val_every_n_epoch``);
+            the test split is scored after the last epoch regardless.
     """
 
     seed: int = 0
@@ -162,6 +164,11 @@ class PoseConfig:
     epochs: int = 150
     steps_per_epoch: int | None = None
     checkpoint_every_n_epochs: int | None = 10
+    val_every_n_epochs: int = 1
+
+    def __post_init__(self) -> None:
+        if self.val_every_n_epochs < 1:
+            raise ValueError(f"val_every_n_epochs must be >= 1, got {self.val_every_n_epochs}")
 
 
 @dataclasses.dataclass

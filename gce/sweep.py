@@ -95,7 +95,9 @@ def parse_grid(arguments: Sequence[str]) -> tuple[list[str], dict[str, list[str]
     """Split ``key=value`` arguments into fixed overrides and grid axes.
 
     Args:
-        arguments: ``key=v`` (fixed, applied to every point) or ``key=a,b,...`` (an axis).
+        arguments: ``key=v`` (fixed, applied to every point), ``key=a,b,...`` (an axis) or
+            ``~key`` (fixed: delete the node before the points' overrides, e.g. to replace a
+            component whole: ``~pose.fusion 'pose.fusion={name: none, feature_dim: 128}'``).
 
     Returns:
         The fixed overrides and the axes (key -> values, in command-line order).
@@ -107,10 +109,13 @@ def parse_grid(arguments: Sequence[str]) -> tuple[list[str], dict[str, list[str]
     axes: dict[str, list[str]] = {}
     seen: set[str] = set()
     for item in arguments:
+        if item.startswith("~") and "=" not in item and len(item) > 1:
+            fixed.append(item)
+            continue
         key, sep, value = item.partition("=")
         if not sep or not key or key.startswith(("+", "~", "-")):
             raise RecipeError(
-                f"sweep argument '{item}' is not of the form key=value or key=a,b,... "
+                f"sweep argument '{item}' is not of the form key=value, key=a,b,... or ~key "
                 "(e.g. pose.fusion=gce_key,gce_value). Options such as --jobs go before it."
             )
         if key in seen:

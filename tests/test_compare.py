@@ -174,3 +174,28 @@ def test_sweep_dir_without_finished_points_says_how_to_finish(tmp_path: Path) ->
     (sweep / "sweep.json").write_text(json.dumps(state))
     with pytest.raises(UserError, match=r"1 failed, 1 pending.*gce sweep r.yaml x=1,2"):
         find_runs([sweep])
+
+
+def test_sweep_point_reusing_another_sweeps_artifact_is_labelled_by_its_own_grid(
+    store: Path, tmp_path: Path
+) -> None:
+    # a0/a1 were trained by a sweep over pose.fusion; this sweep's grid axis is pose.prior
+    sweep = tmp_path / "sweeps" / "priors"
+    sweep.mkdir(parents=True)
+    points = [
+        {
+            "overrides": ["pose.prior.name=instance_semantic", f"seed={s}", f"pose.seed={s}"],
+            "status": "done",
+            "artifacts": {"pose": {"path": str(store / "pose" / digest)}},
+        }
+        for s, digest in ((0, "a0"), (1, "a1"))
+    ]
+    grid = {"fixed": ["pose.epochs=1"]}
+    (sweep / "sweep.json").write_text(json.dumps({"points": points, "grid": grid}))
+    runs = find_runs([sweep])
+    assert [r.overrides.get("pose.prior.name") for r in runs] == ["instance_semantic"] * 2
+    assert "pose.fusion" not in runs[0].overrides
+    assert runs[0].overrides["pose.epochs"] == "1"  # the sweep's fixed overrides count too
+    assert sorted(r.seed for r in runs) == [0, 1]
+    (group,) = compare(runs).groups  # one configuration, two seeds
+    assert group.seeds == [0, 1]

@@ -52,6 +52,14 @@ def test_parse_grid_separates_fixed_overrides_from_axes() -> None:
         parse_grid(["x=1,"])
 
 
+def test_parse_grid_keeps_deletions_in_order_before_the_replacement() -> None:
+    fixed, axes = parse_grid(["~pose.fusion", "pose.fusion={name: none, feature_dim: 8}", "s=1,2"])
+    assert fixed == ["~pose.fusion", "pose.fusion={name: none, feature_dim: 8}"]
+    assert axes == {"s": ["1", "2"]}
+    with pytest.raises(RecipeError, match="not of the form"):
+        parse_grid(["~"])
+
+
 def test_expand_grid_is_the_product_times_seeds() -> None:
     points = expand_grid(
         {"a": ["1", "2"], "b": ["x", "y"]}, seeds=[0, 1], seed_keys=["seed", "pose.seed"]

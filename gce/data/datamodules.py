@@ -71,6 +71,11 @@ class DataConfig:
         point_jitter: AG-Pose's ±5 mm training point noise.
         extra_channels: Extra per-frame maps to crop when present (``parts`` for SynthCat).
         min_test_pixels: Evaluation keeps instances with more valid pixels than this.
+        frame_cache: Decoded, hole-filled frames kept in memory per dataset (least recently
+            used out). 1 re-reads a frame for every sample drawn from another frame (the
+            only sensible value for HouseCat6D's 20k training frames); a small dataset such as
+            the SynthCat demo fits whole and then costs the PNG decoding and depth filling
+            once instead of every epoch.
         val_split: Split used for validation (``None``: no validation loop). Never ``test``.
         test_split: Split used by ``gce test``.
         augment_train: Augmentation of training batches.
@@ -102,6 +107,7 @@ class DataConfig:
     point_jitter: bool = True
     extra_channels: tuple[str, ...] = ("parts",)
     min_test_pixels: int = 16
+    frame_cache: int = 1
     val_split: str | None = "val"
     test_split: str = "test"
     augment_train: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
@@ -217,6 +223,27 @@ class PoseDataModule(_BaseDataModule):
         super().__init__(config)
         self.datasets: dict[str, Dataset] = {}
 
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """As the base class; a batch left without any sample stops with a :class:`DataError`.
+
+        A training frame whose objects all lack valid depth inside their masks (empty masks,
+        zero depth) is left out (with ``skip_bad``, so is any unreadable sample); when that
+        empties a whole batch the pose network has nothing to train on.
+        """
+        if isinstance(batch, dict) and "points" not in batch:
+            skipped = list(batch.get("skipped", []))
+            shown = "; ".join(skipped[:3])
+            if len(skipped) > 3:
+                shown += f"; and {len(skipped) - 3} more"
+            raise DataError(
+                f"every sample of a batch was left out ({shown}). Their objects have no pixel "
+                "with valid depth inside their masks (empty instance masks or zero depth) or "
+                f"their files are unreadable. Inspect the frames with `gce data show "
+                f"{self.config.root} --split SPLIT --index I`, run `gce data check "
+                f"{self.config.root}`, and fix or remove them."
+            )
+        return super().on_after_batch_transfer(batch, dataloader_idx)
+
     @property
     def instances(self) -> list[tuple[str, int]]:
         """The training instance table ``(model_id, category)``; ``instance_id`` indexes it."""
@@ -246,6 +273,7 @@ class PoseDataModule(_BaseDataModule):
             skip_bad=cfg.skip_bad,
             instance_table=[m for m, _ in self.instances],
             min_pixels=cfg.min_test_pixels,
+            frame_cache=cfg.frame_cache,
         )
 
     def setup(self, stage: str | None = None) -> None:
@@ -432,6 +460,9 @@ class SynthGenerateConfig:
 
 class SynthCatDataModule(PoseDataModule):
     """SynthCat, the embedded procedural dataset in the HouseCat6D layout (with part maps)."""
+
+    synthetic = True
+    """Results on it are a pipeline check; the pose stage says so under its test table."""
 
     @dataclasses.dataclass
     class Config(DataConfig):

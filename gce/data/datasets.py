@@ -17,6 +17,7 @@ A bad sample is never replaced by another one.
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
 from collections.abc import Iterator
 from typing import Any
 
@@ -114,6 +115,7 @@ class PoseDataset(Dataset):
         skip_bad: Skip unreadable samples instead of raising.
         instance_table: Training model ids in table order (gives ``instance_id``).
         min_pixels: Evaluation keeps instances with more than this many valid pixels.
+        frame_cache: Loaded frames kept in memory, least recently used out (>= 1).
     """
 
     def __init__(
@@ -126,13 +128,17 @@ class PoseDataset(Dataset):
         skip_bad: bool = False,
         instance_table: list[str] | None = None,
         min_pixels: int = 16,
+        frame_cache: int = 1,
     ) -> None:
+        if frame_cache < 1:
+            raise ValueError(f"frame_cache must be >= 1, got {frame_cache}")
         self.reader, self.split, self.config, self.train = reader, split, config, train
         self.seed, self.skip_bad, self.min_pixels = seed, skip_bad, min_pixels
         self.instance_index = {m: i for i, m in enumerate(instance_table or [])}
         self.frames: list[FrameRecord] = reader.frames(split)
         self.index_skipped: list[str] = []
-        self._cache: tuple[str, LoadedFrame] | None = None
+        self.frame_cache = frame_cache
+        self._cache: OrderedDict[str, LoadedFrame] = OrderedDict()
         self._by_key: dict[str, FrameRecord] | None = None
         if train:
             self.items: list[tuple[int, int]] = [(f, -1) for f in range(len(self.frames))]
@@ -140,9 +146,15 @@ class PoseDataset(Dataset):
             self.items = self._build_eval_index()
 
     def _frame(self, record: FrameRecord) -> LoadedFrame:
-        if self._cache is None or self._cache[0] != record.key:
-            self._cache = (record.key, load_frame(record, self.config))
-        return self._cache[1]
+        frame = self._cache.get(record.key)
+        if frame is None:
+            frame = load_frame(record, self.config)
+            self._cache[record.key] = frame
+            while len(self._cache) > self.frame_cache:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(record.key)
+        return frame
 
     def _build_eval_index(self) -> list[tuple[int, int]]:
         items = []
@@ -158,7 +170,7 @@ class PoseDataset(Dataset):
             for i, instance in enumerate(record.instances or []):
                 if len(instance_pixels(frame, instance, self.config)[1]) > self.min_pixels:
                     items.append((f, i))
-        self._cache = None
+        self._cache.clear()
         return items
 
     def __len__(self) -> int:
@@ -169,6 +181,17 @@ class PoseDataset(Dataset):
         if self._by_key is None:
             self._by_key = {record.key: record for record in self.frames}
         return list(self.reader.load_labels(self._by_key[key]).gt or [])
+
+    def frame_handle_visibility(self, key: str) -> list[int]:
+        """Per-GT mug handle visibility of a frame (in ``frame_ground_truth`` order).
+
+        NOCS gives it (test labels and segmentation results); every other reader, ones.
+        """
+        ground_truth = self.frame_ground_truth(key)  # loads the labels, builds the key index
+        visibility = self._by_key[key].handle_visibility  # type: ignore[index]
+        if visibility is None:
+            return [1] * len(ground_truth)
+        return [int(v) for v in visibility]
 
     def __getitem__(self, key: int | tuple[int, ...]) -> dict[str, Any] | Skipped:
         epoch, index = _unpack(key)

@@ -39,7 +39,7 @@ def build_network(pose: PoseConfig, num_categories: int, registry: Registry) -> 
             use_geometry=prior.geometry if config.use_geometry is None else config.use_geometry,
             semantic_dim=prior.semantic_dim if config.semantic_dim is None else config.semantic_dim,
         )
-    fusion = registry.get("gce.fusions", fusion_spec.name)(config)
+    fusion = registry.instantiate("gce.fusions", fusion_spec.name, config)
     return GCEPoseNet(
         pose.network,
         num_categories,
@@ -129,8 +129,6 @@ class PoseStage(Stage):
         datamodule, network = self.build(context.inputs)
         context.log(describe_encoders(network))
         datamodule.setup("fit")
-        steps = pose.steps_per_epoch or len(datamodule.train_dataloader())
-        task = self.task(network, steps * pose.epochs, context.artifact_dir / RESULTS_DIR)
         extra = {"limit_train_batches": pose.steps_per_epoch} if pose.steps_per_epoch else {}
         trainer = build_trainer(
             self.loaded,
@@ -139,9 +137,14 @@ class PoseStage(Stage):
             context.run_name,
             pose.epochs,
             checkpoint_every_n_epochs=pose.checkpoint_every_n_epochs,
+            check_val_every_n_epoch=pose.val_every_n_epochs,
             **extra,
         )
-        trainer.fit(task, datamodule=datamodule)
+        steps = pose.steps_per_epoch or steps_per_process(
+            datamodule.train_dataloader(), trainer.num_devices * trainer.num_nodes
+        )
+        task = self.task(network, steps * pose.epochs, context.artifact_dir / RESULTS_DIR)
+        trainer.fit(task, datamodule=datamodule, ckpt_path=context.resume_from)
         torch.save(network.state_dict(), context.artifact_dir / NETWORK_FILE)
         last = context.run_dir / "checkpoints" / "last.ckpt"
         if last.is_file():
@@ -185,12 +188,40 @@ class PoseStage(Stage):
         for index, result in enumerate(
             evaluate_path(task.results_dir, evaluation.protocol, iou=variant, curves=True)
         ):
-            suffix = "" if index == 0 else f"-{result.iou}"
+            suffix = "" if index == 0 else f"-{result.iou_variant}"
             write_tables(result, out_dir, suffix=suffix)
             plot_curves(result, out_dir, suffix=suffix)
             console.print(rich_table(result))
+        for caveat in result_caveats(datamodule, task.network):
+            console.print(caveat)
         (out_dir / "test_metrics.json").write_text(json.dumps(task.last_test_metrics, indent=2))
         return task.last_test_metrics
+
+
+def steps_per_process(loader: Any, world_size: int) -> int:
+    """Optimiser steps per epoch of each of ``world_size`` processes.
+
+    The launching process sees the whole epoch; under DDP the epoch sampler gives each process
+    ``ceil(n / world_size)`` samples (padded by wrapping), batched as the loader batches them.
+    """
+    per_process = -(-len(loader.sampler) // max(int(world_size), 1))
+    if loader.drop_last:
+        return per_process // loader.batch_size
+    return -(-per_process // loader.batch_size)
+
+
+def result_caveats(datamodule: Any, network: Any) -> list[str]:
+    """What the reader of a test table must know: synthetic data, a non-pretrained encoder."""
+    notes = []
+    if getattr(datamodule, "synthetic", False):
+        notes.append(
+            "note: these numbers come from SYNTHETIC data (SynthCat, procedural meshes and "
+            "ray-cast RGB-D): they check the pipeline and are not comparable with published "
+            "HouseCat6D / REAL275 results."
+        )
+    if not getattr(network.image_encoder, "pretrained", False):
+        notes.append(f"note: {describe_encoders(network)}.")
+    return notes
 
 
 def describe_encoders(network: Any) -> str:

@@ -65,3 +65,17 @@ def test_gce_test_and_validate_reload_the_trained_network(
     )
     assert main(["validate", str(recipe), "--out", str(tmp_path / "val")]) == 0
     assert "val/5deg2cm" in capsys.readouterr().out
+
+
+def test_test_table_caveats_name_synthetic_data_and_a_non_pretrained_encoder() -> None:
+    from types import SimpleNamespace
+
+    from gce.data.datamodules import HouseCat6DDataModule, SynthCatDataModule
+    from gce.stages.pose import result_caveats
+
+    demo = SimpleNamespace(image_encoder=SimpleNamespace(pretrained=False))
+    paper = SimpleNamespace(image_encoder=SimpleNamespace(pretrained=True))
+    notes = result_caveats(SynthCatDataModule.__new__(SynthCatDataModule), demo)
+    assert len(notes) == 2
+    assert "SYNTHETIC" in notes[0] and "NOT PRETRAINED" in notes[1]
+    assert result_caveats(HouseCat6DDataModule.__new__(HouseCat6DDataModule), paper) == []
