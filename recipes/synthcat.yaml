@@ -16,15 +16,17 @@ data:
     frames_per_scene: 8            # views per scene
     instances_per_category: 4      # training instances per category
     heldout_per_category: 1        # held-out instances, test scenes only
-    val_scenes: 2                  # validation scenes (never test instances)
+    val_scenes: 3                  # validation scenes (never test instances)
     val_heldout_per_category: 1    # instances seen only in val scenes: stage 2 and pose are
                                    # validated on unseen instances without touching test_scene*
-    test_scenes: 2                 # held-out instances
+    test_scenes: 4                 # held-out instances; 4 scenes of >= 4 objects hold every
+                                   # category's held-out instance (an absent class scores 0)
     width: 320                     # frame size (HouseCat6D: 1096 x 852)
     height: 240
   batch_size: 16                   # paper: 36
   eval_batch_size: 32
   num_workers: 0                   # 2 cores: loading in the training process is fastest
+  frame_cache: 256                 # decoded frames kept in memory: the whole demo set fits
   num_points: 256                  # paper: 1024
   model_points: 256                # model points per sample for the object-aware losses
   image_size: 112                  # crop side (8 x 14 patches; paper: 224)
@@ -91,5 +93,6 @@ pose:
     reconstructor_hidden: 256
     pose_hidden: 256
     pose_bottleneck: 128
-  epochs: 60                       # paper: 150
+  epochs: 20                       # paper: 150 (160 steps; see docs/ablation.md for what it learns)
+  val_every_n_epochs: 5            # validation is a quarter of an epoch's cost here
   checkpoint_every_n_epochs: null  # last.ckpt only
