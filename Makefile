@@ -11,7 +11,7 @@ TORCH_INDEX ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.gce-installed
 
-.PHONY: install demo test lint
+.PHONY: install demo example-eval test lint
 
 install: $(STAMP)
 
@@ -22,7 +22,12 @@ $(STAMP): pyproject.toml plugins/gce-plugin-example/pyproject.toml
 	$(BIN)/python -m pip install -e ".[dev]" -e plugins/gce-plugin-example
 	touch $(STAMP)
 
+# The embedded default: SynthCat generated if absent, all four stages on CPU, test table printed
 demo: install
+	$(BIN)/gce fit recipes/synthcat.yaml
+
+# Score the shipped example result set with the HouseCat6D protocol (seconds)
+example-eval: install
 	$(BIN)/gce evaluate examples/results/housecat6d --protocol housecat6d --out runs/example-eval
 
 test: install
