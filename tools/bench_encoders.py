@@ -41,6 +41,7 @@ from rich.table import Table
 from torch import Tensor
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
+from gce.bench.machine import cpu_name
 from gce.geometry import pointops
 from gce.models.encoders.pointnet2 import PointNet2MSG
 
@@ -60,16 +61,6 @@ def timed(fn: Callable[[], Any], repeat: int, warmup: int = 2) -> dict[str, floa
         "min_ms": 1e3 * min(times),
         "max_ms": 1e3 * max(times),
     }
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 # ---------------------------------------------------------------- straightforward versions
