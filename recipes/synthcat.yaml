@@ -93,6 +93,7 @@ pose:
     reconstructor_hidden: 256
     pose_hidden: 256
     pose_bottleneck: 128
-  epochs: 20                       # paper: 150 (160 steps; see docs/ablation.md for what it learns)
-  val_every_n_epochs: 5            # validation is a quarter of an epoch's cost here
+  epochs: 200                      # paper: 150. 1,600 steps: the yaw of asymmetric classes is
+                                   # learned only after ~1,000 (docs/ablation.md)
+  val_every_n_epochs: 25           # validation is a quarter of an epoch's cost here
   checkpoint_every_n_epochs: null  # last.ckpt only

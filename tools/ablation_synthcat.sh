@@ -12,19 +12,21 @@ GCE=${GCE:-.venv/bin/gce}
 JOBS=${JOBS:-1}
 SEEDS=${SEEDS:-0,1}
 RECIPE=recipes/synthcat.yaml
+# the ablation budget: 160 pose steps per run (the demo recipe itself trains 1,600)
+BUDGET=(pose.epochs=20 pose.val_every_n_epochs=5)
 OUT=${OUT:-runs/ablation}
 VIT=("~pose.image_encoder" "pose.image_encoder={name: vit_demo, image_size: 112}" "pose.prior.semantic_dim=96")
 
 # Table 2, rows 1-4 (synthcat_parts encoder, gce_key fusion)
-"$GCE" sweep "$RECIPE" pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,instance_semantic \
+"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,instance_semantic \
   --seeds "$SEEDS" --jobs "$JOBS" --name ablation-priors
 # Table 2, row 0: the AG-Pose baseline (no prior, no fusion)
-"$GCE" sweep "$RECIPE" pose.prior.name=none "~pose.fusion" "pose.fusion={name: none, feature_dim: 128}" \
+"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.prior.name=none "~pose.fusion" "pose.fusion={name: none, feature_dim: 128}" \
   --seeds "$SEEDS" --jobs "$JOBS" --name ablation-row0
 # key vs value tokens of the prototype, synthcat_parts encoder (gce_key is row 4 above: reused)
-"$GCE" sweep "$RECIPE" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" --name ablation-tokens-parts
+"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" --name ablation-tokens-parts
 # key vs value tokens of the prototype, vit_demo encoder (random frozen ViT, prototypes rebuilt)
-"$GCE" sweep "$RECIPE" "${VIT[@]}" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" \
+"$GCE" sweep "$RECIPE" "${BUDGET[@]}" "${VIT[@]}" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" \
   --name ablation-tokens-vit
 
 mkdir -p "$OUT"
