@@ -65,7 +65,7 @@ def build_datamodule(loaded: Any, root: str, workers: int, batch_size: int) -> A
     )
     if hasattr(config, "generate"):
         config = dataclasses.replace(config, generate=None)
-    datamodule = spec.build_class(loaded.registry)(config)
+    datamodule = loaded.registry.instantiate(spec.group, spec.name, config)
     datamodule.setup("fit")
     return datamodule
 

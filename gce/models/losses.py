@@ -43,6 +43,7 @@ was not available when this was written.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Literal, NamedTuple
 
 import torch
@@ -62,6 +63,7 @@ __all__ = [
     "diversity_hinge",
     "diversity_linear",
     "nearest_distance",
+    "nonfinite_terms",
     "object_aware_mask",
     "pose_distance",
     "smooth_l1",
@@ -268,9 +270,14 @@ def pose_distance(
     }
 
 
+def nonfinite_terms(terms: Mapping[str, Tensor]) -> list[str]:
+    """The names of the loss terms holding a NaN or an infinity."""
+    return [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+
+
 def check_finite(terms: dict[str, Tensor]) -> None:
     """Raise ``FloatingPointError`` naming every non-finite loss term."""
-    bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+    bad = nonfinite_terms(terms)
     if bad:
         values = ", ".join(f"{name}={terms[name].detach().tolist()}" for name in bad)
         raise FloatingPointError(f"non-finite loss terms: {values}")

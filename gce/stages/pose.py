@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from gce.pipeline import Stage, StageContext
+from gce.pipeline import LAST_CHECKPOINT, Stage, StageContext
 from gce.recipe_schema import PoseConfig
 from gce.registry import Registry
 
@@ -146,7 +146,7 @@ class PoseStage(Stage):
         task = self.task(network, steps * pose.epochs, context.artifact_dir / RESULTS_DIR)
         trainer.fit(task, datamodule=datamodule, ckpt_path=context.resume_from)
         torch.save(network.state_dict(), context.artifact_dir / NETWORK_FILE)
-        last = context.run_dir / "checkpoints" / "last.ckpt"
+        last = context.run_dir / LAST_CHECKPOINT
         if last.is_file():
             shutil.copy2(last, context.artifact_dir / "last.ckpt")
         metrics = self.test(

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from gce.errors import NonFiniteLossError
+from gce.models.losses import nonfinite_terms
 
 __all__ = ["check_training_loss"]
 
@@ -33,7 +34,7 @@ def check_training_loss(
     Raises:
         NonFiniteLossError: Naming the task, global step, epoch, batch and every bad term.
     """
-    bad = [name for name, value in terms.items() if not bool(torch.isfinite(value).all())]
+    bad = nonfinite_terms(terms)
     if not bad:
         return
     values = ", ".join(f"{name}={_show(terms[name])}" for name in bad)

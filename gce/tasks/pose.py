@@ -184,11 +184,8 @@ class PoseTask(pl.LightningModule):
             by_image[record["key"]].append(record)
         results = []
         for key in sorted(by_image):
-            visibility = getattr(dataset, "frame_handle_visibility", None)
             result = image_result(
-                dataset.frame_ground_truth(key),
-                by_image[key],
-                visibility(key) if visibility is not None else None,
+                dataset.frame_ground_truth(key), by_image[key], dataset.frame_handle_visibility(key)
             )
             results.append((key, result))
         return results

@@ -219,7 +219,7 @@ class ShapeStage1Task(pl.LightningModule):
             mask = (active < self.model.active_basis[category].unsqueeze(1)).to(codes.dtype)
             terms["code_l2"] = self.config.code_regularisation * (codes * mask).pow(2).mean()
         check_training_loss(self, terms, batch_idx)
-        loss = terms["chamfer"] + terms["code_l2"] if "code_l2" in terms else terms["chamfer"]
+        loss = sum(terms.values())
         detached = chamfer.detach().double()
         ones = torch.ones_like(detached)
         self._accumulators = [t.to(detached.device) for t in self._accumulators]
