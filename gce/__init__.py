@@ -16,7 +16,7 @@ __all__ = ["__version__", "load_model"]
 def __getattr__(name: str) -> object:  # PEP 562 lazy attribute
     """``gce.load_model`` without importing torch at ``import gce`` time."""
     if name == "load_model":
-        from gce.predict import load_model
+        from gce.delivery.predict import load_model
 
         return load_model
     raise AttributeError(f"module 'gce' has no attribute {name!r}")

@@ -39,7 +39,7 @@ VERBS: dict[str, Verb] = {
     "compare": Verb("gce.commands.compare", "one table of test metrics across runs or a sweep"),
     "config": Verb("gce.commands.config", "validate a recipe and print it fully resolved"),
     "evaluate": Verb(
-        "gce.metrics.command", "score standard result pickles with the NOCS / HouseCat6D protocol"
+        "gce.commands.evaluate", "score standard result pickles with the NOCS / HouseCat6D protocol"
     ),
     "export": Verb("gce.commands.export", "write a self-contained model file from a pose run"),
     "fit": Verb("gce.commands.fit", "run a recipe's stages, reusing finished artifacts"),
@@ -61,17 +61,15 @@ SUBVERBS: dict[str, tuple[str, dict[str, Verb]]] = {
     "data": (
         "generate, check and inspect datasets",
         {
-            "synth": Verb(
-                "gce.data.synthcat.command", "generate SynthCat in the HouseCat6D layout"
-            ),
+            "synth": Verb("gce.commands.synthcat", "generate SynthCat in the HouseCat6D layout"),
             "check": Verb(
-                "gce.data.commands", "validate a dataset layout", "add_check_arguments", "run_check"
+                "gce.commands.data", "validate a dataset layout", "add_check_arguments", "run_check"
             ),
             "show": Verb(
-                "gce.data.commands", "draw GT boxes on a frame", "add_show_arguments", "run_show"
+                "gce.commands.data", "draw GT boxes on a frame", "add_show_arguments", "run_show"
             ),
             "stats": Verb(
-                "gce.data.commands",
+                "gce.commands.data",
                 "instances and frames per category and split",
                 "add_stats_arguments",
                 "run_stats",

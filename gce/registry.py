@@ -246,7 +246,7 @@ class Registry:
             RecipeError: A parameter is unknown, missing or has the wrong type.
             PluginError: The name is unknown or fails to import.
         """
-        from gce.schema import validate_dataclass
+        from gce.config.schema import validate_dataclass
 
         params = dict(node)
         name = params.pop("name", None)

@@ -35,8 +35,8 @@ import torch
 import yaml
 from torch import Tensor, nn
 
+from gce.config.schema import validate_dataclass
 from gce.models.interfaces import Component, Fusion, ImageEncoder, PointEncoder, Prior, PriorOutput
-from gce.schema import validate_dataclass
 
 _GROUP_OF: dict[type[Component], str] = {
     ImageEncoder: "gce.encoders",

@@ -12,6 +12,8 @@ import pytest
 os.environ.setdefault("WANDB_MODE", "disabled")
 sys.path.insert(0, str(Path(__file__).parent))
 
+pytest_plugins = ["helpers.dataset_fixtures"]
+
 FAKE_ENTRIES = [
     (EntryPoint("fake_fusion", "helpers.fake_plugins:FakeFusion", "gce.fusions"), "gce", "0.1.0"),
     (
@@ -27,7 +29,8 @@ FAKE_ENTRIES = [
 @pytest.fixture
 def fake_registry(monkeypatch: pytest.MonkeyPatch):
     """Make recipe validation use a registry of the fake plugins above."""
-    from gce import recipe, registry
+    from gce import registry
+    from gce.config import recipe
 
     fake = registry.Registry(entries=FAKE_ENTRIES, autoload=True)
     monkeypatch.setattr(recipe, "get_registry", lambda enabled=(): fake)
@@ -65,7 +68,7 @@ def fake_stage_recipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_regi
         ``(recipe path, data folder, run log)``: the fake stages append their name to the log
         each time they run.
     """
-    from gce import pipeline
+    from gce.pipeline import runner as pipeline
     from helpers import fake_stages
 
     monkeypatch.setattr(

@@ -5,7 +5,7 @@ only sizes shrink through command-line overrides, as a user would shrink them:
 
 - ``housecat.yaml`` / ``agpose_housecat.yaml`` read SynthCat (it is written in the HouseCat6D
   layout) with random DINOv2 ViT-S/14 weights saved in the official checkpoint format;
-- ``real275.yaml`` reads the REAL275 / CAMERA25 fixture (tests/data/fixtures/nocs.py: model
+- ``real275.yaml`` reads the REAL275 / CAMERA25 fixture (helpers/dataset_writers/nocs.py: model
   pickles, meshes, segmentation results) with its CAMERA + REAL mix;
 - ``synthcat.yaml`` reads the session SynthCat (generation switched off);
 - the trainer presets compose with ``synthcat.yaml``: ``cpu`` runs all four stages, the GPU
@@ -18,17 +18,16 @@ only sizes shrink through command-line overrides, as a user would shrink them:
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import pickle
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from gce.cli import main
-from gce.recipe import load_recipe
+from gce.config.recipe import load_recipe
+from helpers.dataset_writers.nocs import write_nocs
 
 ROOT = Path(__file__).parents[1] / "recipes"
 TINY_POINTNET = (
@@ -87,21 +86,6 @@ CPU = ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto"]
 GPU_PRESETS = ("gpu", "ddp", "slurm", "torchrun")
 
 
-def _load_fixtures():
-    name = "gce_test_data_fixtures"
-    if name not in sys.modules:
-        folder = Path(__file__).parent / "data" / "fixtures"
-        spec = importlib.util.spec_from_file_location(
-            name, folder / "__init__.py", submodule_search_locations=[str(folder)]
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    from gce_test_data_fixtures.nocs import write_nocs
-
-    return write_nocs
-
-
 @pytest.fixture(scope="module")
 def dinov2_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Random DINOv2 ViT-S/14 weights in the official ``dinov2_vits14_pretrain.pth`` format."""
@@ -116,7 +100,7 @@ def dinov2_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def nocs_root(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     root = tmp_path_factory.mktemp("nocs_recipe")
-    return root, _load_fixtures()(root)
+    return root, write_nocs(root)
 
 
 def test_every_shipped_recipe_is_smoke_run_here() -> None:
@@ -266,7 +250,7 @@ def test_ddp_sim_preset_trains_shape_stage2_in_two_processes(
     capsys.readouterr()
     artifacts = _fit(recipe, synthcat_runs, overrides)  # stage 1 is reused (trainer-independent)
     assert "[shape_stage1] skipped" in capsys.readouterr().err
-    from gce.shape_stage2_artifact import load_stage2_artifact
+    from gce.ssr.stage2_artifact import load_stage2_artifact
 
     regressor = load_stage2_artifact(artifacts["shape_stage2"]).regressor
     assert not regressor.shared_encoder and len(regressor.encoders) == 10  # HouseCat6D classes

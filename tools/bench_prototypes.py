@@ -1,7 +1,7 @@
 """Benchmark: semantic-prototype cost per training instance on CPU (issue 6 §3).
 
 For one SynthCat cup (normalised to unit diagonal), I = 1024 reconstruction points and
-k = 200 (the paper's values), times each step of :func:`gce.prototypes.instance_features`:
+k = 200 (the paper's values), times each step of :func:`gce.ssr.prototypes.instance_features`:
 
 - ``render``: 8 cube-corner ray casts (trimesh + embreex);
 - ``encode_lift``: the encoder on the 8 renders plus the bilinear lift of every hit pixel;
@@ -34,11 +34,11 @@ import numpy as np
 import torch
 import trimesh
 
+from gce.config.stage_configs import PrototypesConfig
 from gce.data.synthcat.shapes import CATEGORIES, build_instance, global_part_id
 from gce.models.encoders.demo import RandomViTDemo, SynthCatPartsOracle
 from gce.models.encoders.dinov2 import build_dinov2
-from gce.prototypes import InstanceMesh, aggregate_knn, lift_features, render_views
-from gce.stage_configs import PrototypesConfig
+from gce.ssr.prototypes import InstanceMesh, aggregate_knn, lift_features, render_views
 
 
 def median_seconds(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:

@@ -39,7 +39,7 @@ from gce.data.models import model_cloud
 from gce.data.synthcat.shapes import CATEGORIES, build_instance
 from gce.geometry.chamfer import chamfer_distance
 from gce.models.shape_init import init_prototype
-from gce.shape_report import reconstruction_report
+from gce.ssr.stage1_report import reconstruction_report
 from gce.tasks.shape_stage1 import Config, ShapeStage1Task
 
 

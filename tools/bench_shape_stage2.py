@@ -93,8 +93,8 @@ def main() -> int:
     fitted = time.perf_counter() - start
     if code:
         return code
-    from gce.pipeline import Pipeline
-    from gce.recipe import load_recipe
+    from gce.config.recipe import load_recipe
+    from gce.pipeline.runner import Pipeline
 
     pipeline = Pipeline(load_recipe(recipe))
     records = {}

@@ -63,7 +63,7 @@ def load_bench_recipe(config: str, overrides: tuple[str, ...] = ()) -> Any:
     Raises:
         UserError: The recipe has no pose section, or does not load.
     """
-    from gce.recipe import compose, load_recipe
+    from gce.config.recipe import compose, load_recipe
 
     path = recipe_path(config)
     composed, _ = compose(path)
@@ -85,10 +85,10 @@ def num_categories(loaded: Any) -> int:
 
 def random_shape_bank(loaded: Any, categories: int, semantic_dim: int, seed: int = 0) -> Any:
     """A shape bank of the recipe's stage sizes with random prototypes, bases and regressor."""
-    from gce.shape_bank import ShapeBank
-    from gce.shape_stage2_artifact import build_regressor
-    from gce.stage_configs import ShapeStage1Config, ShapeStage2Config
-    from gce.stages.shape_stage2 import encoder_node
+    from gce.config.stage_configs import ShapeStage1Config, ShapeStage2Config
+    from gce.pipeline.stages.shape_stage2 import encoder_node
+    from gce.ssr.shape_bank import ShapeBank
+    from gce.ssr.stage2_artifact import build_regressor
 
     recipe = loaded.recipe
     stage1 = recipe.shape_stage1 or ShapeStage1Config()
@@ -172,7 +172,7 @@ class BenchModel:
 def build_bench_model(config: str, device: str = "cpu", seed: int = 0) -> BenchModel:
     """Build the network of a preset or recipe with random weights on ``device``."""
     from gce.models.priors import ShapePrior
-    from gce.stages.pose import build_network
+    from gce.pipeline.stages.pose import build_network
 
     loaded = load_bench_recipe(config)
     categories = num_categories(loaded)

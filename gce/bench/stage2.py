@@ -1,6 +1,6 @@
 """Stage-2 reconstruction per object (paper §3.2): regress (a, s), decode U = s ⊙ (c + Σ a_d v_d).
 
-Times :meth:`gce.shape_bank.ShapeBank.reconstruct` of the random bank built at the recipe's
+Times :meth:`gce.ssr.shape_bank.ShapeBank.reconstruct` of the random bank built at the recipe's
 stage sizes (stage 2's PointNet++ on the observed partial cloud, per-category heads, the
 decoder) on the observed points the pose network would pass it.
 """

@@ -1,8 +1,8 @@
 """``gce compare RUNS... | SWEEP_DIR [--out DIR] [--metrics 5deg2cm,10deg5cm,...]`` (issue 8 §2).
 
 Prints one table of the runs' test metrics, per category and mean ± std over seeds
-(:mod:`gce.compare`), and with ``--out`` writes it as Markdown and CSV. It reads only the run
-and artifact files, so the result does not depend on the wandb mode.
+(:mod:`gce.experiments.compare`), and with ``--out`` writes it as Markdown and CSV. It reads
+only the run and artifact files, so the result does not depend on the wandb mode.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import argparse
 
 from rich.console import Console
 
-from gce.compare import compare, find_runs, rich_tables, write_comparison
+from gce.experiments.compare import compare, find_runs, rich_tables, write_comparison
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

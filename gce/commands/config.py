@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gce.recipe import load_recipe, plugin_versions
+from gce.config.recipe import load_recipe, plugin_versions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

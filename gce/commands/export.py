@@ -1,6 +1,6 @@
 """``gce export ARTIFACT_OR_CKPT --out model.pt [--recipe RECIPE]``: one self-contained model file.
 
-Issue 8 §2; the file format is described in :mod:`gce.export`.
+Issue 8 §2; the file format is described in :mod:`gce.delivery.export`.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gce.export import export_model, read_export
+from gce.delivery.export import export_model, read_export
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

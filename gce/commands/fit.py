@@ -18,10 +18,10 @@ import sys
 
 from rich.console import Console
 
-from gce.interrupt import Interrupted, stop_on_signals
-from gce.pipeline import LAST_CHECKPOINT, Pipeline
-from gce.recipe import LoadedRecipe, load_recipe
-from gce.recipe_schema import STAGE_NAMES
+from gce.config.recipe import LoadedRecipe, load_recipe
+from gce.config.recipe_schema import STAGE_NAMES
+from gce.pipeline.runner import LAST_CHECKPOINT, Pipeline
+from gce.tasks.interrupt import Interrupted, stop_on_signals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -2,8 +2,8 @@
 
 Converts an official AG-Pose checkpoint (``log/<config>/ckpt/epoch_<N>.pt``) into gce's
 AG-Pose-compatible ``none``-prior network and writes a ``gce-agpose-import`` file (format in
-:mod:`gce.agpose_import`): the pose section that rebuilds the network plus its state dict,
-readable with ``torch.load(weights_only=True)`` or :func:`gce.agpose_import.load_import`.
+:mod:`gce.delivery.agpose_import`): the pose section that rebuilds the network plus its state dict,
+readable with ``torch.load(weights_only=True)`` or :func:`gce.delivery.agpose_import.load_import`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from gce.errors import UserError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the verb's arguments."""
-    from gce.agpose_import import AGPOSE_DATASETS
+    from gce.delivery.agpose_import import AGPOSE_DATASETS
 
     parser.add_argument("checkpoint", type=Path, help="AG-Pose epoch_<N>.pt (a state dict)")
     parser.add_argument(
@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Import, write ``--out``, print what was consumed; 0 on success."""
-    from gce.agpose_import import import_agpose, save_import
+    from gce.delivery.agpose_import import import_agpose, save_import
 
     out: Path = args.out
     if out.exists() and not args.force:

@@ -184,9 +184,9 @@ def _as_json(prediction: dict[str, Any]) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     """Predict every frame; write ``poses.json`` and ``overlay.png`` per frame."""
     from gce.data.records import check_intrinsics_fit, read_rgb
+    from gce.delivery.predict import load_model
     from gce.geometry.camera import Intrinsics
-    from gce.predict import load_model
-    from gce.viz import draw_prediction_overlay
+    from gce.viz.overlays import draw_prediction_overlay
 
     if args.mask and not args.category:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")

@@ -10,10 +10,10 @@ import argparse
 
 from rich.console import Console
 
+from gce.config.recipe import load_recipe
+from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError
-from gce.pipeline import Pipeline
-from gce.recipe import load_recipe
-from gce.recipe_schema import STAGE_NAMES
+from gce.pipeline.runner import Pipeline
 
 STAGE = "prototypes"
 

@@ -1,8 +1,9 @@
 """``gce sweep RECIPE key=a,b other=x,y [--seeds 0,1] [--jobs N] [--name NAME]`` (issue 8 §2).
 
-Validates every grid point, then runs each as its own ``gce fit`` process (:mod:`gce.sweep`),
-skipping points whose artifact exists, and prints a summary table. Exit code 1 when a point
-failed (the others still ran), 2 for a user error found before launching.
+Validates every grid point, then runs each as its own ``gce fit`` process
+(:mod:`gce.experiments.sweep`), skipping points whose artifact exists, and prints a summary
+table. Exit code 1 when a point failed (the others still ran), 2 for a user error found before
+launching.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
-from gce.sweep import Sweep, parse_seeds
+from gce.experiments.sweep import Sweep, parse_seeds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

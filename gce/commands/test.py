@@ -13,9 +13,9 @@ from pathlib import Path
 
 from rich.console import Console
 
+from gce.config.recipe import load_recipe
 from gce.errors import UserError
-from gce.pipeline import Pipeline
-from gce.recipe import load_recipe
+from gce.pipeline.runner import Pipeline
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -6,5 +6,5 @@
 - :mod:`gce.data.sample`: the AG-Pose sample builder and the batch format;
 - :mod:`gce.data.augment`: batched on-device augmentation;
 - :mod:`gce.data.datamodules`: the LightningDataModules registered in ``gce.datasets``;
-- :mod:`gce.data.commands`: ``gce data check | show | stats``.
+- :mod:`gce.commands.data`: ``gce data check | show | stats``.
 """

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gce.config.recipe_schema import OptimizerConfig
 from gce.data.augment import pose_to_camera
 from gce.metrics.posemap import PoseMAP
 from gce.metrics.results_io import write_result
 from gce.models.gce_pose import GCEPoseNet, NetworkOutput
 from gce.models.losses import PoseLoss, PosePrediction, PoseTarget
-from gce.recipe_schema import OptimizerConfig
 from gce.tasks.numerics import check_training_loss
 
 
@@ -204,7 +204,7 @@ class PoseTask(pl.LightningModule):
         self.val_metric.reset()
         self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, rank_zero_only=True)
 
-    # ------------------------------------------- validation figures (gce.viz, issue 7 §3)
+    # ------------------------------------------- validation figures (gce.viz.overlays, issue 7 §3)
     validation_image_frames: int = 2
     """Validation frames drawn at every validation epoch end (0: none)."""
 
@@ -212,13 +212,13 @@ class PoseTask(pl.LightningModule):
         """Predicted (red) vs GT (green) boxes and keypoint NOCS errors of the first val frames.
 
         Rank zero only. PNGs go to ``<log dir>/images/epoch_XXXX/``; loggers with a
-        ``log_image`` method (wandb) get them too. Drawing lives in :mod:`gce.viz`.
+        ``log_image`` method (wandb) get them too. Drawing lives in :mod:`gce.viz.overlays`.
         """
         datamodule = getattr(self.trainer, "datamodule", None)
         dataset = getattr(datamodule, "datasets", {}).get("val")
         if not self.validation_image_frames or dataset is None or not self.trainer.is_global_zero:
             return
-        from gce.viz import save_and_log_images, validation_images
+        from gce.viz.overlays import save_and_log_images, validation_images
 
         def prepare(batch: dict[str, Any]) -> dict[str, Any]:
             batch = self.transfer_batch_to_device(batch, self.device, 0)

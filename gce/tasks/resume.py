@@ -6,7 +6,7 @@ data side is already a pure function of ``(seed, epoch, index)`` (:class:`EpochS
 sample builder, the batch augmentation); :class:`EpochSeed` makes torch's, numpy's and
 Python's global generators one too, so a module that draws from them in a training step
 (dropout) also repeats exactly. :class:`InterruptReport` writes the progress into an
-:class:`~gce.interrupt.Interrupted` passing Lightning's ``on_exception`` hook, for the
+:class:`~gce.tasks.interrupt.Interrupted` passing Lightning's ``on_exception`` hook, for the
 message ``gce fit`` prints.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
-from gce.interrupt import Interrupted
+from gce.tasks.interrupt import Interrupted
 
 __all__ = ["EpochSeed", "InterruptReport"]
 
@@ -44,7 +44,7 @@ class EpochSeed(Callback):
 
 
 class InterruptReport(Callback):
-    """Record how far ``fit`` got on an :class:`~gce.interrupt.Interrupted` passing through."""
+    """Record how far ``fit`` got on a :class:`~gce.tasks.interrupt.Interrupted` passing by."""
 
     def on_exception(
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException

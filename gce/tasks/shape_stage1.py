@@ -8,7 +8,7 @@ Adam at 1e-3 for 1000 epochs (the recipe value; demo recipes use fewer).
 
 Per-instance codes (a, s) are learnable embeddings (an auto-decoder; ssr-spec §5.3 option C, the
 issue's choice), so each instance's codes are its optimal codes ā, s̄ when training ends. The
-exported artifact (:mod:`gce.shape_artifact`) stores them in the option-A table with each
+exported artifact (:mod:`gce.ssr.stage1_artifact`) stores them in the option-A table with each
 instance's chamfer, after the exact gauge-fixing reparametrisations of ssr-spec §5.3.
 
 Batch contract (``gce.data.datamodules.ShapeDataModule``, stage 1): ``points (B, M, 3)``
@@ -29,6 +29,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 
+from gce.config.stage_configs import ShapeStage1Config as Config
 from gce.errors import DataError
 from gce.geometry.chamfer import chamfer_distance
 from gce.models.shape_curriculum import PlateauCurriculum, phase_names, phase_state
@@ -40,8 +41,7 @@ from gce.models.shape_model import (
     fold_mean_scale,
     normalise_basis,
 )
-from gce.shape_artifact import InstanceCode, Stage1Artifact
-from gce.stage_configs import ShapeStage1Config as Config
+from gce.ssr.stage1_artifact import InstanceCode, Stage1Artifact
 from gce.tasks.numerics import check_training_loss
 
 __all__ = ["Config", "ShapeStage1Task"]

@@ -32,11 +32,11 @@ import lightning.pytorch as pl
 import torch
 from torch import Tensor
 
+from gce.config.stage_configs import ShapeStage2Config as Config
 from gce.errors import DataError
 from gce.geometry.chamfer import chamfer_distance
 from gce.models.shape_regressor import ShapeRegressor
-from gce.shape_artifact import Stage1Artifact
-from gce.stage_configs import ShapeStage2Config as Config
+from gce.ssr.stage1_artifact import Stage1Artifact
 from gce.tasks.numerics import check_training_loss
 
 __all__ = ["Config", "ShapeStage2Task", "centred_points"]

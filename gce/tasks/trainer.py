@@ -17,10 +17,10 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
-from gce.recipe import LoadedRecipe
+from gce.config.recipe import LoadedRecipe
 from gce.tasks.layer_sync import layer_sync_for
 from gce.tasks.resume import EpochSeed, InterruptReport
-from gce.tracking import make_loggers
+from gce.tasks.tracking import make_loggers
 
 
 def build_trainer(

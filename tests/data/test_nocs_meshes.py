@@ -18,7 +18,7 @@ from gce.data.datasets import PoseDataset
 from gce.data.nocs import NOCS
 from gce.data.sample import SampleConfig
 from gce.errors import DataError
-from gce.prototypes import load_instance_mesh, reader_has_meshes
+from gce.ssr.prototypes import load_instance_mesh, reader_has_meshes
 from gce.tasks.pose import image_result
 
 CONFIG = SampleConfig(num_points=256, fill_depth=False)

@@ -18,8 +18,8 @@ import pytest
 import trimesh
 
 from gce import safe_pickle
+from gce.commands import synthcat as command
 from gce.data import synthcat
-from gce.data.synthcat import command
 from gce.data.synthcat.shapes import (
     CATEGORIES,
     PART_COLORS,

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 synthcat = pytest.importorskip("gce.data.synthcat")
 
-from gce.data import commands  # noqa: E402
+from gce.commands import data as commands  # noqa: E402
 from gce.data.datasets import PoseDataset  # noqa: E402
 from gce.data.housecat6d import HouseCat6D  # noqa: E402
 from gce.data.sample import SampleConfig  # noqa: E402

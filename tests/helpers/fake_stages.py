@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from gce.pipeline import Stage, StageContext
+from gce.pipeline.runner import Stage, StageContext
 
 DATA: dict[str, Any] = {"root": None, "fail": set()}
 

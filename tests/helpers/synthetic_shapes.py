@@ -7,7 +7,7 @@ import torch
 from gce.models.encoders.pointnet2 import PointNet2MSG
 from gce.models.shape_regressor import ShapeRegressor
 from gce.registry import component_node
-from gce.shape_artifact import InstanceCode, Stage1Artifact
+from gce.ssr.stage1_artifact import InstanceCode, Stage1Artifact
 
 TINY_ENCODER = component_node("pointnet2_msg", PointNet2MSG.Config.tiny())
 """The tiny PointNet++ preset as a recipe node."""

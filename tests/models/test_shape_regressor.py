@@ -7,7 +7,7 @@ import torch
 
 from gce.models.encoders.pointnet2 import PointNet2MSG
 from gce.models.shape_regressor import CategoryLinear, ShapeRegressor
-from gce.shape_stage2_artifact import build_regressor
+from gce.ssr.stage2_artifact import build_regressor
 from helpers.synthetic_shapes import TINY_ENCODER, partial_clouds
 
 

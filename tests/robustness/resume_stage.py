@@ -23,10 +23,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from gce.data.datasets import EpochSampler
-from gce.pipeline import Stage, StageContext
+from gce.pipeline.runner import Stage, StageContext
 
 STAGES = {"pose": "resume_stage:LinearPose"}
-"""``gce.pipeline.STAGES`` for a recipe of the linear stage."""
+"""``gce.pipeline.runner.STAGES`` for a recipe of the linear stage."""
 
 SAMPLES, FEATURES, BATCH = 24, 6, 4
 WEIGHTS_FILE = "weights.pt"
@@ -109,8 +109,8 @@ class KilledMidWrite(LinearPose):
 def main(argv: list[str]) -> int:
     """``python resume_stage.py fit RECIPE ...``: the gce CLI with :data:`STAGES`."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from gce import pipeline
     from gce.cli import main as gce_main
+    from gce.pipeline import runner as pipeline
 
     pipeline.STAGES = dict(STAGES)
     return gce_main(argv)

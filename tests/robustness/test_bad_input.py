@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import torch
 
-from gce import recipe as recipe_module
 from gce import safe_pickle
 from gce.cli import main
+from gce.config import recipe as recipe_module
 from gce.metrics.results_io import write_result
 from gce.metrics.synthetic import make_results
 from gce.registry import GROUPS, Registry, _installed_entries
@@ -49,8 +49,8 @@ class Case(NamedTuple):
 @pytest.fixture(scope="module")
 def setup(synthcat_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Setup:
     """An untrained tiny network exported as a model file, and one object's mask."""
-    from gce.export import build_from_recipe, export_model
-    from gce.recipe import load_recipe
+    from gce.config.recipe import load_recipe
+    from gce.delivery.export import build_from_recipe, export_model
 
     folder = tmp_path_factory.mktemp("bad_input")
     recipe = folder / "tiny.yaml"

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from gce.cli import main
+from gce.config.stage_configs import ShapeStage2Config
 from gce.errors import NonFiniteLossError
 from gce.models.losses import PoseLoss
-from gce.stage_configs import ShapeStage2Config
 from gce.tasks.numerics import check_training_loss
 from gce.tasks.shape_stage2 import ShapeStage2Task
 from helpers.synthetic_shapes import partial_clouds, synthetic_stage1, tiny_regressor

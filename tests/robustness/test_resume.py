@@ -2,8 +2,9 @@
 checkpoint and a clear message, ``--resume`` reaches exactly what an uninterrupted run gives,
 and a stage killed mid-write leaves nothing the next run reuses.
 
-A sweep surviving a failing point: tests/test_sweep.py::test_failing_point_is_reported_and_
-the_rest_finish and ::test_real_sweep_runs_points_as_processes_resumes_and_compares.
+A sweep surviving a failing point, in tests/experiments/test_sweep.py:
+test_failing_point_is_reported_and_the_rest_finish and
+test_real_sweep_runs_points_as_processes_resumes_and_compares.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ import pytest
 import resume_stage
 import torch
 
-from gce import pipeline
 from gce.cli import main
+from gce.pipeline import runner as pipeline
 from gce.tasks import trainer as trainer_module
 
 LINEAR_RECIPE = """stages: [pose]

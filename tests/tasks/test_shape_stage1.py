@@ -12,8 +12,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from gce.errors import DataError, UserError
 from gce.geometry.chamfer import chamfer_distance
-from gce.shape_artifact import load_stage1_artifact, save_stage1_artifact
-from gce.shape_report import reconstruction_report, write_report
+from gce.ssr.stage1_artifact import load_stage1_artifact, save_stage1_artifact
+from gce.ssr.stage1_report import reconstruction_report, write_report
 from gce.tasks.shape_stage1 import Config, ShapeStage1Task
 
 POINTS = 64

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from gce.config.stage_configs import ShapeStage2Config
 from gce.errors import DataError
 from gce.geometry.chamfer import chamfer_distance
-from gce.stage_configs import ShapeStage2Config
 from gce.tasks.shape_stage2 import ShapeStage2Task, centred_points
 from helpers.synthetic_shapes import partial_clouds, synthetic_stage1, tiny_regressor
 

@@ -1,0 +1,372 @@
+"""Load, compose, override, resolve and validate recipes (OmegaConf + dataclass schemas).
+
+``gce <verb> RECIPE [key=value ...]``:
+
+1. **Compose**: the YAML file is loaded; ``extends:`` (a path or a list, relative to the file)
+   names base recipes merged first, in order, later keys winning; the file itself wins last.
+2. **Override**: Hydra-style dotted ``key=value`` arguments are merged on top (values parse as
+   YAML: ``pose.epochs=3``, ``trainer.devices=[0,1]``, ``tracking.wandb=true``).
+3. **Resolve**: ``${...}`` and ``${oc.env:VAR,default}`` interpolations are resolved.
+4. **Validate**, in two phases: (1) the skeleton (:class:`gce.config.recipe_schema.Recipe`) and the
+   ``plugins:`` list; (2) each component node against the ``Config`` dataclass of the plugin
+   its ``name`` selects. Every problem is reported at once with its key path, the file it came
+   from and the nearest valid key. Nothing runs before validation passes.
+
+Example:
+    >>> from gce.config.recipe import load_recipe
+    >>> loaded = load_recipe("recipes/synthcat.yaml", ["pose.epochs=2"])  # doctest: +SKIP
+    >>> loaded.recipe.pose.epochs  # doctest: +SKIP
+    2
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping, Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import yaml
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from gce.config.recipe_schema import Recipe
+from gce.config.schema import ValidationContext, validate_dataclass
+from gce.errors import RecipeError
+from gce.registry import BUILTIN_DISTRIBUTION, Registry, get_registry
+
+COMMAND_LINE = "command line"
+
+
+@dataclasses.dataclass(frozen=True)
+class ComponentSpec:
+    """A validated component node: which plugin, and its typed config.
+
+    Attributes:
+        group: Entry-point group.
+        name: Registered name.
+        config: Instance of the plugin's ``Config`` dataclass.
+    """
+
+    group: str
+    name: str
+    config: Any
+
+    def node(self) -> dict[str, Any]:
+        """Return the plain recipe node that selects this component."""
+        return {"name": self.name, **dataclasses.asdict(self.config)}
+
+    def build_class(self, registry: Registry | None = None) -> type:
+        """The component's class."""
+        return (registry or get_registry()).get(self.group, self.name)
+
+    def build(self, registry: Registry | None = None) -> Any:
+        """Instantiate the component."""
+        return (registry or get_registry()).instantiate(self.group, self.name, self.config)
+
+
+@dataclasses.dataclass
+class LoadedRecipe:
+    """A recipe after composition, overrides, resolution and validation.
+
+    Attributes:
+        source: The recipe file.
+        overrides: The command-line overrides applied.
+        data: The fully resolved plain data (what ``--print-config`` prints).
+        recipe: The validated, typed recipe.
+        registry: The plugin registry the recipe was validated with.
+    """
+
+    source: Path
+    overrides: list[str]
+    data: dict[str, Any]
+    recipe: Recipe
+    registry: Registry
+
+    def to_yaml(self) -> str:
+        """Return the resolved recipe as YAML."""
+        return to_yaml(self.data)
+
+    def save(self, directory: str | Path) -> Path:
+        """Write the resolved recipe (with plugin versions) to ``directory/recipe.yaml``."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        target = directory / "recipe.yaml"
+        header = (
+            f"# resolved from {self.source}"
+            + (f" with overrides: {' '.join(self.overrides)}" if self.overrides else "")
+            + "\n"
+            + "".join(f"# plugin {line}\n" for line in plugin_versions(self.recipe, self.registry))
+        )
+        target.write_text(header + self.to_yaml())
+        return target
+
+
+def to_yaml(data: Mapping[str, Any]) -> str:
+    """Dump plain data as block-style YAML with keys in recipe order."""
+    return yaml.safe_dump(_plain(data), sort_keys=False, default_flow_style=False)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _read_yaml(path: Path, included_from: Path | None) -> DictConfig:
+    if not path.is_file():
+        where = f" (named in 'extends:' of {included_from})" if included_from else ""
+        raise RecipeError(
+            f"recipe file {path} not found{where}. Recipes ship in the repository's recipes/ "
+            "folder; `extends:` paths are relative to the file that names them."
+        )
+    try:
+        loaded = OmegaConf.load(path)
+    except (yaml.YAMLError, OmegaConfBaseException) as error:
+        raise RecipeError(f"{path}: not valid YAML: {error}") from error
+    if not isinstance(loaded, DictConfig):
+        raise RecipeError(f"{path}: a recipe must be a mapping of sections, got a list.")
+    return loaded
+
+
+def _record_origins(node: Any, prefix: str, source: str, origins: dict[str, str]) -> None:
+    if isinstance(node, DictConfig):
+        for key in node:
+            path = f"{prefix}.{key}" if prefix else str(key)
+            origins[path] = source
+            _record_origins(node._get_node(key), path, source, origins)
+    elif isinstance(node, ListConfig):
+        origins[prefix] = source
+
+
+def compose(path: str | Path, _stack: tuple[Path, ...] = ()) -> tuple[DictConfig, dict[str, str]]:
+    """Load a recipe file and merge its ``extends:`` bases (later keys win).
+
+    Args:
+        path: The recipe file.
+
+    Returns:
+        The merged (unresolved) config and the origin file of every key path.
+
+    Raises:
+        RecipeError: A file is missing or invalid, or ``extends`` forms a cycle.
+    """
+    path = Path(path).resolve()
+    if path in _stack:
+        cycle = " -> ".join(str(p) for p in (*_stack, path))
+        raise RecipeError(f"'extends:' forms a cycle: {cycle}")
+    config = _read_yaml(path, _stack[-1] if _stack else None)
+    bases = config.pop("extends", None)
+    if bases is None:
+        bases = []
+    elif isinstance(bases, str):
+        bases = [bases]
+    elif not isinstance(bases, ListConfig) or not all(isinstance(b, str) for b in bases):
+        raise RecipeError(f"{path}: 'extends' must be a path or a list of paths, got {bases!r}")
+    merged = OmegaConf.create({})
+    origins: dict[str, str] = {}
+    for base in bases:
+        base_config, base_origins = compose(path.parent / base, (*_stack, path))
+        merged = OmegaConf.merge(merged, base_config)
+        origins.update(base_origins)
+    _record_origins(config, "", _display(path), origins)
+    merged = OmegaConf.merge(merged, config)
+    return merged, origins
+
+
+def _display(path: Path) -> str:
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def apply_overrides(
+    config: DictConfig, overrides: Sequence[str], origins: dict[str, str]
+) -> DictConfig:
+    """Apply command-line overrides in order: ``key=value`` merges, ``~key`` deletes.
+
+    A mapping value merges into the node it overrides (other keys stay); delete the node
+    first to replace it whole: ``~pose.fusion 'pose.fusion={name: none, feature_dim: 128}'``.
+
+    Raises:
+        RecipeError: An override is malformed or deletes a key that does not exist.
+    """
+    for item in overrides:
+        if item.startswith("~"):
+            key = item[1:]
+            parent_key, _, leaf = key.rpartition(".")
+            parent = OmegaConf.select(config, parent_key) if parent_key else config
+            if not key or "=" in key or not isinstance(parent, DictConfig) or leaf not in parent:
+                raise RecipeError(
+                    f"override '{item}': there is no key '{key}' to delete (~key deletes an "
+                    "existing key, e.g. ~pose.fusion)."
+                )
+            del parent[leaf]
+            for path in [p for p in origins if p == key or p.startswith(f"{key}.")]:
+                del origins[path]
+            continue
+        key, sep, _ = item.partition("=")
+        if not sep or not key or key.startswith(("+", "-")):
+            raise RecipeError(
+                f"override '{item}' is not of the form key=value or ~key (e.g. pose.epochs=5, "
+                "tracking.wandb=true, ~pose.fusion)."
+            )
+        try:
+            dotlist = OmegaConf.from_dotlist([item])
+        except OmegaConfBaseException as error:
+            raise RecipeError(f"cannot parse the override '{item}': {error}") from error
+        _record_origins(dotlist, "", COMMAND_LINE, origins)
+        config = OmegaConf.merge(config, dotlist)
+    return config
+
+
+def resolve(config: DictConfig, source: str) -> dict[str, Any]:
+    """Resolve interpolations and return plain data.
+
+    Raises:
+        RecipeError: An interpolation refers to a missing key or fails.
+    """
+    try:
+        data = OmegaConf.to_container(config, resolve=True, throw_on_missing=True)
+    except OmegaConfBaseException as error:
+        detail = str(error).splitlines()[0]
+        key = getattr(error, "full_key", None)
+        where = f" at '{key}'" if key else ""
+        raise RecipeError(f"{source}: cannot resolve an interpolation{where}: {detail}") from error
+    assert isinstance(data, dict)
+    return data
+
+
+def validate(
+    data: Mapping[str, Any], origins: Mapping[str, str], source: str
+) -> tuple[Recipe, Registry]:
+    """Validate resolved recipe data in two phases and return the typed recipe.
+
+    Raises:
+        RecipeError: Listing every problem, each with key path, origin and suggestion.
+    """
+    skeleton = validate_dataclass(Recipe, data, context=ValidationContext(origins), source=source)
+    registry = get_registry(skeleton.plugins)
+    _check_plugin_distributions(skeleton.plugins, origins)
+
+    def on_component(group: str, node: dict[str, Any], path: str) -> ComponentSpec:
+        config = validate_dataclass(
+            registry.get(group, node["name"]).Config,
+            {k: v for k, v in node.items() if k != "name"},
+            path=path,
+            context=ValidationContext(origins),
+        )
+        return ComponentSpec(group, node["name"], config)
+
+    recipe = validate_dataclass(
+        Recipe, data, context=ValidationContext(origins, on_component=on_component), source=source
+    )
+    problems = check_pose_components(recipe, registry)
+    if problems:
+        count = len(problems)
+        lines = "\n".join(f"  - {line}" for line in problems)
+        raise RecipeError(
+            f"invalid config in {source} ({count} problem{'s' if count != 1 else ''}):\n{lines}"
+        )
+    return recipe, registry
+
+
+def check_pose_components(recipe: Recipe, registry: Registry) -> list[str]:
+    """Return the invalid prior / fusion combinations of the pose section (paper Table 2)."""
+    pose = recipe.pose
+    if pose is None:
+        return []
+    prior = registry.get("gce.priors", pose.prior.name)
+    fusion = registry.get("gce.fusions", pose.fusion.name)
+    names = f"prior '{pose.prior.name}' with fusion '{pose.fusion.name}'"
+    problems = []
+    if prior.points is not None and not fusion.consumes_prior:
+        problems.append(
+            f"pose: {names}: this fusion ignores the prior; use prior 'none' "
+            "(the AG-Pose baseline) or a fusion such as 'gce_key'."
+        )
+    if prior.points is None and fusion.consumes_prior:
+        problems.append(
+            f"pose: {names}: this fusion needs a prior's global points; pick a "
+            "prior (e.g. 'instance_semantic') or fusion 'none'."
+        )
+    if prior.semantic and fusion.prototype_tokens is None:
+        problems.append(
+            f"pose: {names}: the prior carries semantic features but the fusion "
+            "declares no prototype token type to build them from."
+        )
+    config = pose.fusion.config
+    use_geometry = getattr(config, "use_geometry", None)
+    if use_geometry is not None and use_geometry != prior.geometry:
+        problems.append(
+            f"pose.fusion.use_geometry: {use_geometry} contradicts prior "
+            f"'{pose.prior.name}' (geometry={prior.geometry}); leave it unset."
+        )
+    semantic_dim = getattr(config, "semantic_dim", None)
+    expected = getattr(pose.prior.config, "semantic_dim", 0) if prior.semantic else 0
+    if semantic_dim is not None and semantic_dim != expected:
+        problems.append(
+            f"pose.fusion.semantic_dim: {semantic_dim} contradicts prior "
+            f"'{pose.prior.name}' ({expected}); leave it unset."
+        )
+    return problems
+
+
+def _check_plugin_distributions(names: Iterable[str], origins: Mapping[str, str]) -> None:
+    for name in names:
+        try:
+            metadata.distribution(name)
+        except metadata.PackageNotFoundError:
+            origin = origins.get("plugins", "the recipe")
+            raise RecipeError(
+                f"plugins (from {origin}): distribution '{name}' is not installed. Install it "
+                f"(pip install {name}) or remove it from 'plugins:'."
+            ) from None
+
+
+def load_recipe(path: str | Path, overrides: Sequence[str] = ()) -> LoadedRecipe:
+    """Compose, override, resolve and validate a recipe.
+
+    Args:
+        path: The recipe YAML file.
+        overrides: Dotted ``key=value`` overrides, applied before validation.
+
+    Returns:
+        The loaded recipe.
+
+    Raises:
+        RecipeError: The recipe cannot be loaded or does not validate.
+    """
+    source = Path(path)
+    config, origins = compose(source)
+    config = apply_overrides(config, overrides, origins)
+    data = resolve(config, str(source))
+    data.setdefault("name", source.stem)
+    recipe, registry = validate(data, origins, str(source))
+    return LoadedRecipe(source, list(overrides), data, recipe, registry)
+
+
+def component_specs(value: Any, path: str = "") -> list[tuple[str, ComponentSpec]]:
+    """Return every :class:`ComponentSpec` inside a validated recipe, with its key path."""
+    found: list[tuple[str, ComponentSpec]] = []
+    if isinstance(value, ComponentSpec):
+        found.append((path, value))
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for field in dataclasses.fields(value):
+            child = f"{path}.{field.name}" if path else field.name
+            found.extend(component_specs(getattr(value, field.name), child))
+    return found
+
+
+def plugin_versions(recipe: Recipe, registry: Registry) -> list[str]:
+    """Return ``path: group/name from distribution version`` for every component used."""
+    lines = []
+    for path, spec in component_specs(recipe):
+        info = registry.info(spec.group, spec.name)
+        origin = "built-in" if info.distribution == BUILTIN_DISTRIBUTION else info.distribution
+        lines.append(f"{path}: {spec.group}/{spec.name} from {origin} {info.version}")
+    return lines

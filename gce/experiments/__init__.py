@@ -1,0 +1,1 @@
+"""Experiments across runs: sweeps over recipe overrides and comparison tables."""

@@ -1,0 +1,364 @@
+"""Run a recipe's stages in order, handing each the artifacts of the stages before it.
+
+The stages of GCE-Pose (paper §3): ``shape_stage1`` -> ``prototypes`` -> ``shape_stage2`` ->
+``pose``. Each stage is a :class:`Stage` subclass named in :data:`STAGES` and imported only
+when it runs. For each stage the pipeline
+
+1. computes the artifact hash from the stage's config section, the hashes of the artifacts it
+   consumes and the fingerprint of its data (:mod:`gce.pipeline.store`);
+2. skips the stage, saying so, when that artifact exists (unless ``force``);
+3. otherwise creates the run directory ``<runs>/<recipe>/<stage>/<run-id>/`` holding the
+   resolved recipe, seeds the stage with its own seed, and runs it into a temporary artifact
+   directory that is renamed into the store when the stage returns.
+
+With ``resume`` (``gce fit --resume``) a stage without its artifact continues the newest run
+directory of the same artifact hash that holds ``checkpoints/last.ckpt`` (the epoch-boundary
+checkpoint: :attr:`StageContext.resume_from`, handed to ``Trainer.fit(ckpt_path=...)``). An
+:class:`~gce.tasks.interrupt.Interrupted` passing a stage is tagged with the stage and its run
+directory, for the message of ``gce fit``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as dt
+import importlib
+import json
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+from gce.config.recipe import LoadedRecipe
+from gce.config.recipe_schema import STAGE_NAMES
+from gce.errors import RecipeError, UserError
+from gce.pipeline.store import Artifact, ArtifactStore, artifact_hash, fingerprint_data
+from gce.tasks.interrupt import Interrupted
+
+STAGES: dict[str, str] = {
+    "shape_stage1": "gce.pipeline.stages.shape_stage1:ShapeStage1Stage",
+    "shape_stage2": "gce.pipeline.stages.shape_stage2:ShapeStage2Stage",
+    "prototypes": "gce.pipeline.stages.prototypes:PrototypesStage",
+    "pose": "gce.pipeline.stages.pose:PoseStage",
+}
+"""Stage name -> ``module:Class`` of its :class:`Stage` (imported lazily)."""
+
+
+@dataclasses.dataclass
+class StageContext:
+    """What a running stage gets.
+
+    Attributes:
+        loaded: The validated recipe.
+        artifact_dir: Temporary directory to write the artifact into.
+        inputs: Artifacts of the consumed stages, by stage name.
+        run_dir: This run's log directory (resolved recipe, logs, checkpoints).
+        run_name: Name for loggers (recipe name + overrides).
+        seed: The stage's seed.
+        log: Prints one line to the console.
+        resume_from: The checkpoint to continue training from (``gce fit --resume``), or
+            None for a fresh run; stages pass it to ``Trainer.fit(ckpt_path=...)``.
+    """
+
+    loaded: LoadedRecipe
+    artifact_dir: Path
+    inputs: dict[str, Artifact]
+    run_dir: Path
+    run_name: str
+    seed: int
+    log: Callable[[str], None]
+    resume_from: Path | None = None
+
+
+class Stage(ABC):
+    """One stage of the pipeline.
+
+    Subclasses set ``name`` and ``consumes`` and implement :meth:`config`,
+    :meth:`data_paths` and :meth:`run`.
+
+    Args:
+        loaded: The validated recipe.
+    """
+
+    name: ClassVar[str]
+    consumes: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, loaded: LoadedRecipe) -> None:
+        self.loaded = loaded
+
+    @abstractmethod
+    def config(self) -> Any:
+        """Return the stage's config section: everything that changes its artifact."""
+
+    def seed(self) -> int:
+        """Return the stage's own seed (default: ``seed`` of its config section)."""
+        config = self.config()
+        default = self.loaded.recipe.seed
+        if isinstance(config, Mapping):
+            return int(config.get("seed", default))
+        return int(getattr(config, "seed", default))
+
+    @abstractmethod
+    def data_paths(self) -> list[Path]:
+        """Return the files or directories whose content the artifact depends on."""
+
+    @abstractmethod
+    def run(self, context: StageContext) -> dict[str, Any]:
+        """Train or compute; write the artifact into ``context.artifact_dir``.
+
+        Returns:
+            Extra fields for the artifact record (e.g. summary metrics).
+        """
+
+
+@dataclasses.dataclass(frozen=True)
+class StageResult:
+    """What happened to one stage: its artifact and whether it ran or was reused."""
+
+    stage: str
+    artifact: Artifact
+    skipped: bool
+    run_dir: Path | None
+
+
+def stage_class(name: str) -> type[Stage]:
+    """Import and return the :class:`Stage` class of ``name``.
+
+    Raises:
+        RecipeError: The stage is not available.
+    """
+    target = STAGES.get(name)
+    if target is None:
+        available = ", ".join(STAGES) or "none"
+        raise RecipeError(
+            f"stage '{name}' is not available in this version of gce (available: {available}). "
+            "Remove it from the recipe's 'stages:' list."
+        )
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
+
+
+RUN_RECORD = "run.json"
+"""In every run directory: the stage and the full artifact hash it trains (for ``--resume``)."""
+LAST_CHECKPOINT = Path("checkpoints") / "last.ckpt"
+"""A run directory's epoch-boundary checkpoint (see :func:`gce.tasks.trainer.build_trainer`)."""
+
+
+def run_name(loaded: LoadedRecipe) -> str:
+    """Return a readable run name: the recipe name and its overrides."""
+    return " ".join([loaded.recipe.name, *loaded.overrides])
+
+
+class Pipeline:
+    """Runs a recipe's stages against the artifact store.
+
+    Args:
+        loaded: The validated recipe.
+        log: Console printer (default: ``print``).
+    """
+
+    def __init__(self, loaded: LoadedRecipe, log: Callable[[str], None] = print) -> None:
+        self.loaded = loaded
+        self.log = log
+        recipe = loaded.recipe
+        self.runs_root = Path(recipe.paths.runs)
+        self.store = ArtifactStore(recipe.paths.artifacts or self.runs_root / "artifacts")
+        data = recipe.data
+        if data is not None:  # e.g. SynthCat generates itself before anything is hashed
+            prepare = getattr(data.build_class(loaded.registry), "prepare", None)
+            if prepare is not None:
+                prepare(data.config, log)
+        self._stages = {name: stage_class(name)(loaded) for name in recipe.stages}
+        self._hashes: dict[str, str] = {}
+
+    def artifact_hash(self, name: str) -> str:
+        """Return the artifact hash of stage ``name`` (computed once)."""
+        if name not in self._hashes:
+            stage = self._stage(name)
+            inputs = {dep: self.artifact_hash(dep) for dep in stage.consumes}
+            data = fingerprint_data(stage.data_paths())
+            self._hashes[name] = artifact_hash(name, stage.config(), inputs, data)
+        return self._hashes[name]
+
+    def stage(self, name: str) -> Stage:
+        """The recipe's stage ``name``.
+
+        Raises:
+            RecipeError: The recipe does not list it.
+        """
+        return self._stage(name)
+
+    def inputs(self, name: str) -> dict[str, Artifact]:
+        """The stored artifacts stage ``name`` consumes.
+
+        Raises:
+            UserError: One of them is not in the store yet.
+        """
+        found = {}
+        for dep in self._stage(name).consumes:
+            artifact = self.artifact(dep)
+            if artifact is None:
+                raise UserError(
+                    f"stage '{name}' needs the '{dep}' artifact {self.artifact_hash(dep)}, which "
+                    f"is not in {self.store.root}. Run `gce fit {self.loaded.source}` without "
+                    f"--stage (or with --stage {dep}) first."
+                )
+            found[dep] = artifact
+        return found
+
+    def _stage(self, name: str) -> Stage:
+        if name not in self._stages:
+            raise RecipeError(
+                f"a stage needs the artifact of '{name}', which the recipe's 'stages:' "
+                f"({', '.join(self.loaded.recipe.stages)}) does not list. Add '{name}' to it."
+            )
+        return self._stages[name]
+
+    def artifact(self, name: str) -> Artifact | None:
+        """Return the stored artifact of stage ``name`` for this recipe, if it exists."""
+        return self.store.get(name, self.artifact_hash(name))
+
+    def resumable_run(self, name: str) -> Path | None:
+        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``."""
+        digest = self.artifact_hash(name)
+        stage_dir = self.runs_root / self.loaded.recipe.name / name
+        candidates = [*stage_dir.glob(f"*-{digest[:6]}"), *stage_dir.glob(f"*-{digest[:6]}-*")]
+        for run_dir in sorted(candidates, key=_started, reverse=True):
+            try:
+                record = json.loads((run_dir / RUN_RECORD).read_text())
+            except (OSError, ValueError):
+                continue
+            if (
+                record.get("hash") == digest
+                and not record.get("finished")
+                and (run_dir / LAST_CHECKPOINT).is_file()
+            ):
+                return run_dir
+        return None
+
+    def run(
+        self, only: Sequence[str] = (), force: bool = False, resume: bool = False
+    ) -> list[StageResult]:
+        """Run the recipe's stages (or only the named ones) in pipeline order.
+
+        Args:
+            only: Stages to run; their inputs must already be in the store.
+            force: Rerun stages whose artifact exists.
+            resume: Continue a stage from the ``last.ckpt`` of its newest unfinished run
+                directory (:meth:`resumable_run`) instead of starting it afresh (ignored
+                with ``force``).
+
+        Raises:
+            UserError: A named stage is not in the recipe, or an input artifact is missing.
+        """
+        for name in only:
+            if name not in self._stages:
+                raise RecipeError(
+                    f"--stage {name}: the recipe's stages are {', '.join(self._stages)}."
+                )
+        selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
+        results = []
+        for name in selected:
+            results.append(self._run_stage(name, force, resume))
+        return results
+
+    def _run_stage(self, name: str, force: bool, resume: bool = False) -> StageResult:
+        stage = self._stages[name]
+        digest = self.artifact_hash(name)
+        existing = self.store.get(name, digest)
+        if existing is not None and not force:
+            self.log(
+                f"[{name}] skipped: artifact {digest} exists ({existing.path}); --force reruns it"
+            )
+            return StageResult(name, existing, True, None)
+        inputs = self.inputs(name)
+        run_dir = None if force else self.resumable_run(name)
+        if run_dir is not None and resume:
+            resume_from = run_dir / LAST_CHECKPOINT
+            self.log(f"[{name}] resuming from {resume_from}")
+            _keep_metrics_log(run_dir)
+        else:
+            if run_dir is not None:
+                self.log(
+                    f"[{name}] {run_dir} holds an unfinished run of this artifact; --resume "
+                    "would continue it from its last checkpoint"
+                )
+            elif resume:
+                self.log(f"[{name}] no checkpoint of artifact {digest} to resume; starting it")
+            run_dir = _new_run_dir(self.runs_root / self.loaded.recipe.name / name, digest)
+            resume_from = None
+        self.loaded.save(run_dir)
+        _write_run_record(run_dir, name, digest, finished=False)
+        self.log(f"[{name}] running: artifact {digest}, logs in {run_dir}")
+        record = {
+            "recipe": str(self.loaded.source),
+            "overrides": self.loaded.overrides,
+            "run_dir": str(run_dir),
+            "inputs": {dep: artifact.hash for dep, artifact in inputs.items()},
+            "config": stage.config(),
+        }
+        seed = stage.seed()
+        _seed_everything(seed)
+        try:
+            with self.store.write(name, digest, record) as tmp:
+                context = StageContext(
+                    self.loaded, tmp, inputs, run_dir, run_name(self.loaded), seed, self.log
+                )
+                extra = stage.run(dataclasses.replace(context, resume_from=resume_from))
+                if extra:
+                    record.update(extra)
+        except Interrupted as interrupted:
+            interrupted.stage, interrupted.run_dir = name, run_dir
+            raise
+        artifact = self.store.get(name, digest)
+        assert artifact is not None
+        _write_run_record(run_dir, name, digest, finished=True)
+        self.log(f"[{name}] done: {artifact.path}")
+        return StageResult(name, artifact, False, run_dir)
+
+
+def _new_run_dir(stage_dir: Path, digest: str) -> Path:
+    """Create ``<stamp>-<hash[:6]>`` (``-2``, ``-3``... when a run started in the same second)."""
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    base, count = f"{stamp}-{digest[:6]}", 1
+    while True:
+        run_dir = stage_dir / (base if count == 1 else f"{base}-{count}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            count += 1
+
+
+def _started(run_dir: Path) -> tuple[str, int]:
+    """Sort key of run directories: start stamp, then the same-second counter."""
+    parts = run_dir.name.split("-")  # <date>-<time>-<hash[:6]>[-<counter>]
+    counter = int(parts[3]) if len(parts) > 3 and parts[3].isdigit() else 1
+    return "-".join(parts[:2]), counter
+
+
+def _keep_metrics_log(run_dir: Path) -> None:
+    """Keep the interrupted part's ``metrics.csv`` (Lightning's CSV logger deletes it)."""
+    log = run_dir / "metrics.csv"
+    if log.is_file():
+        parts = len(list(run_dir.glob("metrics-part*.csv")))
+        with contextlib.suppress(FileNotFoundError):  # another DDP rank was first
+            log.rename(run_dir / f"metrics-part{parts + 1}.csv")
+
+
+def _write_run_record(run_dir: Path, stage: str, digest: str, finished: bool) -> None:
+    record = {"stage": stage, "hash": digest, "finished": finished}
+    (run_dir / RUN_RECORD).write_text(json.dumps(record))
+
+
+def _seed_everything(seed: int) -> None:
+    import random
+
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)

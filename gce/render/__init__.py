@@ -1,0 +1,1 @@
+"""Rendering for SynthCat and the semantic prototypes: the trimesh / embreex ray caster."""

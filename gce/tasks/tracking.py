@@ -1,0 +1,55 @@
+"""Experiment tracking: a CSV log for every run, wandb when the recipe switches it on.
+
+wandb runs offline unless the recipe's ``tracking.mode`` or the ``WANDB_MODE`` environment
+variable says otherwise (``WANDB_MODE`` wins, so CI's ``WANDB_MODE=disabled`` always holds).
+The run name is the recipe name with its overrides; ``group`` is the recipe run (or the sweep,
+via ``GCE_WANDB_GROUP``); ``job_type`` is the stage; the full resolved recipe is the config.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from lightning.pytorch.loggers import CSVLogger, Logger
+
+from gce.config.recipe import LoadedRecipe
+
+GROUP_ENV = "GCE_WANDB_GROUP"
+
+
+def wandb_mode(loaded: LoadedRecipe) -> str:
+    """Return the effective wandb mode: ``WANDB_MODE`` if set, else the recipe's."""
+    return os.environ.get("WANDB_MODE") or loaded.recipe.tracking.mode
+
+
+def make_loggers(loaded: LoadedRecipe, stage: str, run_dir: Path, run_name: str) -> list[Logger]:
+    """Return the Lightning loggers of one stage run.
+
+    Args:
+        loaded: The validated recipe.
+        stage: Stage name (wandb ``job_type``).
+        run_dir: The run directory; ``metrics.csv`` is written there.
+        run_name: Run name (recipe + overrides).
+    """
+    loggers: list[Logger] = [CSVLogger(save_dir=str(run_dir), name="", version="")]
+    tracking = loaded.recipe.tracking
+    if tracking.wandb:
+        from lightning.pytorch.loggers import WandbLogger
+
+        group = os.environ.get(GROUP_ENV) or run_name
+        options: dict[str, Any] = {
+            "name": f"{run_name} [{stage}]",
+            "project": tracking.project,
+            "group": group,
+            "job_type": stage,
+            "save_dir": str(run_dir),
+            "mode": wandb_mode(loaded),
+            "config": loaded.data,
+            "tags": list(tracking.tags),
+        }
+        if tracking.entity:
+            options["entity"] = tracking.entity
+        loggers.append(WandbLogger(**options))
+    return loggers

@@ -1,0 +1,1 @@
+"""Drawings for people: pose boxes and keypoint overlays on frames."""
