@@ -18,76 +18,18 @@ the pose task maps them back with the batch's augmentation transform.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from gce.config.network import NetworkConfig
 from gce.models.gafa import GeometricAwareFeatureAggregator
 from gce.models.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor
 from gce.models.image_features import PointImageFeatures
 from gce.models.interfaces import Fusion, ImageEncoder, PointEncoder, Prior
 from gce.models.keypoints import KeypointDetector
-
-
-@dataclasses.dataclass
-class NetworkConfig:
-    """Widths and counts of the keypoint core (defaults: the paper / AG-Pose).
-
-    Attributes:
-        feature_dim: C, keypoint feature width (256 = C1 geometry + C2 image).
-        image_feature_dim: C2, image features per point after the projection (128).
-        num_keypoints: M, learnable keypoint queries (96).
-        attention_heads: Heads of every attention block (4).
-        attention_ffn: FFN width of the attention blocks (256).
-        detector_blocks: IAKD cross/self-attention blocks (4).
-        detector_temperature: IAKD heat-map temperature (0.1).
-        gafa_neighbours: k of each GAFA block ((16, 32)).
-        gafa_tau: GAFA cosine divisor (5.0).
-        nocs_hidden: NOCS predictor hidden width (512).
-        nocs_blocks: NOCS predictor self-attention blocks (2).
-        nocs_bins: Soft-argmax bins per axis (64).
-        reconstructor_hidden: Keypoint reconstructor hidden width (512).
-        points_per_keypoint: Points the reconstructor decodes per keypoint (10).
-        pose_hidden: Pose/size head hidden width (512).
-        pose_bottleneck: Pose/size head bottleneck width (256).
-        image_projection_order: ``project_first`` (fewest FLOPs) or ``sample_first``
-            (AG-Pose's order); equal outputs up to float rounding.
-    """
-
-    feature_dim: int = 256
-    image_feature_dim: int = 128
-    num_keypoints: int = 96
-    attention_heads: int = 4
-    attention_ffn: int = 256
-    detector_blocks: int = 4
-    detector_temperature: float = 0.1
-    gafa_neighbours: tuple[int, ...] = (16, 32)
-    gafa_tau: float = 5.0
-    nocs_hidden: int = 512
-    nocs_blocks: int = 2
-    nocs_bins: int = 64
-    reconstructor_hidden: int = 512
-    points_per_keypoint: int = 10
-    pose_hidden: int = 512
-    pose_bottleneck: int = 256
-    image_projection_order: str = "project_first"
-
-    def __post_init__(self) -> None:
-        if not 0 < self.image_feature_dim < self.feature_dim:
-            raise ValueError(
-                f"image_feature_dim must lie in (0, feature_dim={self.feature_dim}), got "
-                f"{self.image_feature_dim}"
-            )
-        if self.feature_dim % self.attention_heads:
-            raise ValueError("feature_dim must be divisible by attention_heads")
-
-    @property
-    def point_feature_dim(self) -> int:
-        """C1, the width the point encoder must output."""
-        return self.feature_dim - self.image_feature_dim
 
 
 class NetworkOutput(NamedTuple):

@@ -42,7 +42,6 @@ was not available when this was written.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from typing import Literal, NamedTuple
 
@@ -50,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gce.config.network import PoseLossConfig
 from gce.errors import RecipeError
 from gce.geometry.rotations import canonicalize_symmetric_y
 
@@ -290,40 +290,11 @@ class PoseLoss(nn.Module):
         config: Variant, weights and thresholds.
     """
 
-    @dataclasses.dataclass
-    class Config:
-        """Loss options.
+    Config = PoseLossConfig
 
-        Attributes:
-            variant: ``"paper"`` (GCE-Pose's equations) or ``"agpose"`` (AG-Pose's code).
-            weights: Per-term weight overrides, keyed by the variant's term names (paper: ocd,
-                div, rec, nocs, pose; agpose: pose, nocs, cd, diversity, recon, delta);
-                unnamed terms keep :data:`DEFAULT_WEIGHTS`.
-            tau1: Object-aware outlier threshold τ1 in NOCS units (eq. 1).
-            tau2: Diversity threshold τ2 in NOCS units (eq. 3, paper variant).
-            diversity_reduction: ``"sum"`` over ordered pairs (eq. 3) or ``"mean"``.
-            agpose_diversity_threshold: AG-Pose's diversity threshold in metres (0.01).
-            object_aware: Restrict to ``P*`` — paper: L_ocd and L_rec; agpose: the
-                reconstruction chamfer only (AG-Pose: NOCS yes, HouseCat6D no). Needs
-                ``target.mask`` or ``target.model``.
-            nocs_beta: Smooth-L1 β of the NOCS term (AG-Pose 0.1).
-            canonicalize_symmetric: Replace the GT rotation of ``target.symmetric`` samples by
-                its max-trace member about y.
-        """
-
-        variant: Literal["paper", "agpose"] = "paper"
-        weights: dict[str, float] | None = None
-        tau1: float = 0.1
-        tau2: float = 0.2
-        diversity_reduction: Literal["sum", "mean"] = "sum"
-        agpose_diversity_threshold: float = 0.01
-        object_aware: bool = True
-        nocs_beta: float = 0.1
-        canonicalize_symmetric: bool = True
-
-    def __init__(self, config: Config | None = None) -> None:
+    def __init__(self, config: PoseLossConfig | None = None) -> None:
         super().__init__()
-        self.config = config = config or self.Config()
+        self.config = config = config or PoseLossConfig()
         if config.variant not in DEFAULT_WEIGHTS:
             raise RecipeError(
                 f"loss.variant must be one of {sorted(DEFAULT_WEIGHTS)}, got {config.variant!r}"
