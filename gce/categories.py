@@ -1,7 +1,9 @@
 """The category tables of the supported datasets: names in id order and symmetric classes.
 
 One source for the readers (:mod:`gce.data`), SynthCat (:mod:`gce.data.synthcat`) and the
-evaluation protocols (:mod:`gce.metrics.protocols`); datasets-and-eval.md §1.5 and §2.
+evaluation protocols (:mod:`gce.metrics.protocols`); docs/reference-behaviour.md#housecat6d-layout
+and
+#nocs-layout.
 """
 
 from __future__ import annotations

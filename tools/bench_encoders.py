@@ -1,4 +1,4 @@
-"""Benchmark: point ops, PointNet2MSG and DINOv2 ViT-S/14 on CPU (issue 5 §5).
+"""Benchmark: point ops, PointNet2MSG and DINOv2 ViT-S/14 on CPU.
 
 Measures, in one run and on one machine:
 

@@ -1,4 +1,4 @@
-"""Benchmark: semantic-prototype cost per training instance on CPU (issue 6 §3).
+"""Benchmark: semantic-prototype cost per training instance on CPU.
 
 For one SynthCat cup (normalised to unit diagonal), I = 1024 reconstruction points and
 k = 200 (the paper's values), times each step of :func:`gce.ssr.prototypes.instance_features`:

@@ -1,4 +1,4 @@
-"""Benchmark: stage 1 of Semantic Shape Reconstruction on CPU at the paper's sizes (issue 6 §1-2).
+"""Benchmark: stage 1 of Semantic Shape Reconstruction on CPU at the paper's sizes.
 
 Measures, on one machine:
 

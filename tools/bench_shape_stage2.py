@@ -3,8 +3,8 @@
 Generates a SynthCat dataset (3 categories by default), runs ``gce fit`` with
 ``stages: [shape_stage1, shape_stage2]`` and writes the stage-2 report numbers (chamfer ×10⁻³,
 NOCS space, val split = training instances in new views) with the settings and wall times to
-``docs/benchmarks/shape-stage2-cpu-<date>.json``. Issue 6's "Done when": stage 2 beats the
-prototype alone.
+``docs/benchmarks/shape-stage2-cpu-<date>.json``. The check passes when stage 2 beats
+the prototype alone.
 
     python tools/bench_shape_stage2.py [--work DIR] [--epochs 30] [--stage1-epochs 300]
 """

@@ -1,4 +1,4 @@
-"""Benchmark: SynthCat generation speed in frames/s (issue 4 §2, "frames/s is a benchmark").
+"""Benchmark: SynthCat generation speed in frames/s.
 
 Renders a small SynthCat dataset (all ten categories, sensor noise on) at 640×480 with 0 and 2
 workers and at HouseCat6D's native 1096×852 with 0 workers, and writes

@@ -1,4 +1,4 @@
-"""``gce bench``: speed, memory and FLOPs of GCE-Pose on this machine (issue 9 §1, issue 7 §4).
+"""``gce bench``: speed, memory and FLOPs of GCE-Pose on this machine (docs/performance.md).
 
 One run measures, for a recipe's pose network built with random weights (no downloads; inputs
 synthesised at the recipe's sizes):
@@ -17,7 +17,7 @@ synthesised at the recipe's sizes):
   the trainable parameters.
 
 Each measure runs in its own spawned process by default, so its peak RSS is its own
-(:mod:`gce.bench.runner`). :mod:`gce.bench.targets` checks the issue's targets and
+(:mod:`gce.bench.runner`). :mod:`gce.bench.targets` checks the performance targets and
 :mod:`gce.bench.report` prints the rich table and writes the JSON.
 """
 

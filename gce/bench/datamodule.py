@@ -1,4 +1,4 @@
-"""``PoseDataModule`` training samples/s with 0 and 2 workers (issue 9 §1).
+"""``PoseDataModule`` training samples/s with 0 and 2 workers.
 
 The loader is the recipe's DataModule (its sample sizes, hole filling, model clouds, one
 random instance per image) on a dataset in the HouseCat6D layout: a SynthCat generated into a

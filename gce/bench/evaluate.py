@@ -1,4 +1,4 @@
-"""``gce evaluate`` on 2,750 synthetic result images (REAL275's test split size; issue 9 §1).
+"""``gce evaluate`` on 2,750 synthetic result images (REAL275's test split size).
 
 Writes deterministic per-image result pickles (:func:`gce.metrics.synthetic.make_results`:
 about 4.5 GT objects and 5 predictions per image) into a temporary folder and times the verb

@@ -1,4 +1,4 @@
-"""Pose inference per object, with and without the image encoder (issue 9 §1).
+"""Pose inference per object, with and without the image encoder.
 
 "Without the image encoder" runs the network on the encoder's tokens computed beforehand
 (as when the frozen DINOv2 runs elsewhere or its tokens are cached): everything the pose

@@ -1,9 +1,10 @@
 """FLOPs of the per-point image features in AG-Pose's order against gce's exact reformulation.
 
-AG-Pose (``model/Net.py``; agpose-spec §1.3) upsamples the ViT tokens to the full crop,
+AG-Pose (``model/Net.py``; docs/reference-behaviour.md#image-features) upsamples the ViT tokens to
+the full crop,
 projects every pixel with a 1x1 convolution (384 -> 128) and gathers the points' pixels: at 224
-that projection alone is 224² x 384 x 128 x 2 = 4.93 GFLOPs per object, issue 7's "avoidable
-full-resolution projection". :class:`gce.models.image_features.PointImageFeatures` computes the
+that projection alone is 224² x 384 x 128 x 2 = 4.93 GFLOPs per object, an avoidable
+full-resolution projection. :class:`gce.models.image_features.PointImageFeatures` computes the
 same features (equal to float rounding; tests/models/test_image_features.py) from the chosen
 pixels' bilinear taps only, projecting the h x w tokens first (``project_first``, the default)
 or the sampled features (``sample_first``). :func:`projection_flops` counts all three on the

@@ -101,7 +101,7 @@ def measures_table(report: dict[str, Any]) -> Table:
 
 
 def targets_table(report: dict[str, Any]) -> Table:
-    """The issue's targets, met or not."""
+    """The performance targets, met or not."""
     table = Table(title="targets")
     for column in ("target", "goal", "measured", "met", "note"):
         table.add_column(column)

@@ -1,4 +1,4 @@
-"""The targets of issue 9 §1 and issue 7 §4, judged on a ``gce bench`` report.
+"""The performance targets of docs/performance.md, judged on a ``gce bench`` report.
 
 - pose inference without the image encoder at batch 8 reaches >= 50 % of the FLOP-limited rate
   (achieved GFLOP/s over the machine's practical matmul GFLOP/s);
@@ -9,9 +9,9 @@
 - a batch-36 training step stays under 8 GB (8000 MB) peak RSS;
 - ``gce evaluate`` scores 2,750 images in < 10 s;
 - the full network costs <= 25 GFLOPs per object (AG-Pose: ~27, 4.9 of them its
-  full-resolution projection) — issue 7's goal.
+  full-resolution projection, docs/reference-behaviour.md#parameter-counts-and-flops).
 
-The issue states them for the 2-core CPU at the paper configuration; other configurations
+They are stated for the 2-core CPU at the paper configuration; other configurations
 are judged the same way and say so. A target whose measure is missing or failed, or (quick
 runs) was measured at other sizes, is ``met: null``.
 """
@@ -21,9 +21,9 @@ from __future__ import annotations
 from typing import Any
 
 AGPOSE_TRAINABLE_PARAMETERS = 11.4e6
-"""AG-Pose (DINOv2, HouseCat6D) trainable parameters, as issue 7 §4 quotes them."""
+"""AG-Pose (DINOv2, HouseCat6D) trainable parameters (see the module docstring)."""
 AGPOSE_GFLOP_PER_OBJECT = 27.0
-"""AG-Pose GFLOPs per object (issue 7 §4), 4.9 of them the full-resolution projection."""
+"""AG-Pose GFLOPs per object, 4.9 of them the full-resolution projection."""
 
 
 def _find(rows: list[dict[str, Any]] | None, **match: Any) -> dict[str, Any] | None:
@@ -111,7 +111,7 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     gflop = model.get("gflop_per_object")
     rows.append(
         _target(
-            "GFLOPs per object, full network (issue 7)",
+            "GFLOPs per object, full network",
             "<= 25",
             gflop,
             None if gflop is None else gflop <= 25.0,

@@ -5,7 +5,7 @@ the recipe's batch augmentation (:class:`gce.data.augment.BatchAugmenter`, which
 in the training process after the batch transfer), :meth:`PoseTask.predict_batch`, the
 recipe's loss, ``backward`` and the optimiser and scheduler of
 :meth:`PoseTask.configure_optimizers`. ``step_s`` times forward + loss + backward + optimizer
-(the issue's definition) and ``augment_s`` the augmentation separately.
+(the target's definition) and ``augment_s`` the augmentation separately.
 """
 
 from __future__ import annotations

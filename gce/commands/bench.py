@@ -1,9 +1,9 @@
-"""``gce bench [--config paper|demo|RECIPE] [--device cpu|cuda] [--out FILE.json]`` (issue 9 §1).
+"""``gce bench [--config paper|demo|RECIPE] [--device cpu|cuda] [--out FILE.json]``.
 
 Measures the machine's matmul limit, pose inference (batch 1 and 8, with and without the image
 encoder), training steps (batch 8 and 36), stage-2 reconstruction, the DataModule (0 and 2
 workers), ``gce evaluate`` on 2,750 images, FLOPs per object and peak RSS (:mod:`gce.bench`),
-prints a table with the issue's targets and writes the JSON (default
+prints a table with the performance targets of docs/performance.md and writes the JSON (default
 ``docs/benchmarks/bench-<config>-<device>-<date>.json``).
 """
 

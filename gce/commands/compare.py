@@ -1,4 +1,4 @@
-"""``gce compare RUNS... | SWEEP_DIR [--out DIR] [--metrics 5deg2cm,10deg5cm,...]`` (issue 8 §2).
+"""``gce compare RUNS... | SWEEP_DIR [--out DIR] [--metrics 5deg2cm,10deg5cm,...]``.
 
 Prints one table of the runs' test metrics, per category and mean ± std over seeds
 (:mod:`gce.experiments.compare`), and with ``--out`` writes it as Markdown and CSV. It reads

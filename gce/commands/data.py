@@ -1,4 +1,4 @@
-"""The ``gce data check | show | stats`` sub-verbs (issue 4 §4).
+"""The ``gce data check | show | stats`` sub-verbs (docs/datasets.md).
 
 - ``gce data check ROOT --format housecat6d|nocs``: validate a layout; print every kind of
   problem with its count and a few example paths; exit 1 when anything is wrong.

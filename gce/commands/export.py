@@ -1,6 +1,6 @@
 """``gce export ARTIFACT_OR_CKPT --out model.pt [--recipe RECIPE]``: one self-contained model file.
 
-Issue 8 §2; the file format is described in :mod:`gce.delivery.export`.
+The file format is described in :mod:`gce.delivery.export`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""``gce import-agpose CKPT --dataset housecat6d|real275 --out model.pt`` (issue 7 §3).
+"""``gce import-agpose CKPT --dataset housecat6d|real275 --out model.pt``.
+
+See docs/reference-behaviour.md#checkpoints.
 
 Converts an official AG-Pose checkpoint (``log/<config>/ckpt/epoch_<N>.pt``) into gce's
 AG-Pose-compatible ``none``-prior network and writes a ``gce-agpose-import`` file (format in

@@ -1,4 +1,4 @@
-"""``gce predict``: poses and overlays for your own RGB-D frames (issue 8 §3).
+"""``gce predict``: poses and overlays for your own RGB-D frames.
 
 ``gce predict --model model.pt --rgb a.png --depth a.png --intrinsics K.txt (--mask m.png
 --category cup | --instances inst.png --labels 1:cup,2:bottle) [--depth-scale 1000] --out DIR``.

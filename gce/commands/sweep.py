@@ -1,4 +1,4 @@
-"""``gce sweep RECIPE key=a,b other=x,y [--seeds 0,1] [--jobs N] [--name NAME]`` (issue 8 §2).
+"""``gce sweep RECIPE key=a,b other=x,y [--seeds 0,1] [--jobs N] [--name NAME]``.
 
 Validates every grid point, then runs each as its own ``gce fit`` process
 (:mod:`gce.experiments.sweep`), skipping points whose artifact exists, and prints a summary

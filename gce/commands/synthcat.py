@@ -1,4 +1,4 @@
-"""``gce data synth``: generate a SynthCat dataset in the HouseCat6D layout (issue 4 §2).
+"""``gce data synth``: generate a SynthCat dataset in the HouseCat6D layout (docs/datasets.md).
 
 Example::
 

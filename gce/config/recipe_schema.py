@@ -112,7 +112,9 @@ class EvaluationConfig:
 
 @dataclasses.dataclass
 class OptimizerConfig:
-    """Adam + CyclicLR ``triangular2`` of the pose stage (paper §4.1; agpose-spec §4).
+    """Adam + CyclicLR ``triangular2`` of the pose stage (paper §4.1).
+
+    See docs/reference-behaviour.md#learning-rate-cycle.
 
     Attributes:
         base_lr: Lowest learning rate of the cycle (2e-5).

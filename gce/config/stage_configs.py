@@ -15,13 +15,15 @@ from gce.config.schema import component_field
 
 @dataclasses.dataclass
 class ShapeStage1Config:
-    """The ``shape_stage1`` recipe section (paper §3.2 and appendix; ssr-spec §5.2).
+    """The ``shape_stage1`` recipe section (paper §3.2 and appendix).
+
+    See docs/reference-behaviour.md#stage-1-curriculum.
 
     Attributes:
         num_points: I, points of each prototype (paper: 1024).
         num_basis: D, deformation basis vectors per category (paper: 5).
         basis: ``pointwise`` free D × I × 3 vectors (paper appendix) or ``parametric``
-            (Loiseau's per-point MLP fields, ssr-spec §1.3).
+            (deep-linear-shapes' per-point MLP fields, ``dlm/models/linearshapemodel.py``).
         parametric_hidden: Hidden widths of the parametric fields (Loiseau: 128, 128, 128).
         scale_parametrisation: Positive parametrisation of the anisotropic scale, ``exp`` or
             ``softplus`` (both give s = 1 at raw 0).
@@ -34,9 +36,9 @@ class ShapeStage1Config:
         scale_phase: Give the scale its own curriculum phase before the basis (otherwise it
             switches on with basis_1).
         plateau_tolerance: Relative improvement over the best epoch loss that resets the
-            plateau counter (ssr-spec §5.2: 1e-4 to 1e-3).
+            plateau counter (1e-4 to 1e-3, docs/reference-behaviour.md#stage-1-curriculum).
         plateau_patience: Epochs without such an improvement that end a phase (Loiseau: 10).
-        phase_max_epochs: Per-phase epoch cap (ssr-spec §5.2: 100; 0 disables it). With
+        phase_max_epochs: Per-phase epoch cap (about 100; 0 disables it). With
             fewer instances than the batch size an epoch is one step, so the plateau and the
             cap count steps: consider a larger cap for small datasets.
         phase_min_epochs: Epochs a phase lasts at least before a plateau may end it.
@@ -53,8 +55,8 @@ class ShapeStage1Config:
         seed: Seed of the code initialisation and of the prototype initialisation.
         cloud_points: Points per complete training cloud (None: ``num_points``).
         dense_points: Area-weighted surface samples the clouds are drawn from by FPS
-            (ssr-spec §5.1: ~10k).
-        batch_size: Clouds per batch (ssr-spec: min(128, instances)).
+            (paper appendix: ~10k).
+        batch_size: Clouds per batch (deep-linear-shapes: min(128, instances)).
     """
 
     num_points: int = 1024
@@ -90,7 +92,8 @@ class ShapeStage2Config:
     Stage 2 freezes stage 1's prototypes c^k and bases V^k and trains, per category, a
     PointNet++ encoder shared by a shape-code head D^k and a scale head S^k on the observed
     partial cloud (centred, metres, camera orientation), with
-    ``L = λ_CD·CD(U, X) + λ_para·(λ1·|a − ā| + λ2·|s − s̄|)`` (paper appendix; ssr-spec §5.4).
+    ``L = λ_CD·CD(U, X) + λ_para·(λ1·|a − ā| + λ2·|s − s̄|)`` (paper appendix;
+    docs/reference-behaviour.md#stage-2).
 
     Attributes:
         encoder: Point-encoder node (``gce.encoders``; paper: ``pointnet2_msg``) on the
@@ -98,13 +101,14 @@ class ShapeStage2Config:
         shared_encoder: One encoder for every category (an option) instead of one per
             category (the paper). The heads are per category either way.
         head_hidden: Hidden widths of each head after the max-pooled encoder feature
-            (ssr-spec §5.4: Loiseau's 256, 128).
+            (deep-linear-shapes ``dlm/models/decoders.py``: 256, 128).
         lambda_cd: λ_CD (paper: 1.0).
         lambda_para: λ_para (paper: 0.1).
         lambda_code: λ1, weight of |a − ā| (paper: 1.0).
         lambda_scale: λ2, weight of |s − s̄| (paper: 0.1).
-        l1_reduction: Reduction of the L1 terms over their dimensions: ``mean`` (ssr-spec
-            §5.4's suggestion) or ``sum`` (eq. 6 read literally); always the mean over the batch.
+        l1_reduction: Reduction of the L1 terms over their dimensions: ``mean`` (gce's default,
+            docs/reference-behaviour.md#stage-2) or ``sum`` (eq. 6 read literally); always the mean
+            over the batch.
         lr: Adam learning rate (paper: 1e-3).
         epochs: Training epochs (paper: 30).
         batch_size: Samples per training batch (capped at the number of training images).
@@ -138,12 +142,13 @@ class PrototypesConfig:
     Every training CAD model, normalised to unit box diagonal (the stage-1 NOCS frame), is
     rendered from 8 cube-corner cameras; the frozen image encoder's tokens are lifted to the
     exact ray hits, averaged over the ``knn`` nearest lifted points of each point of the
-    instance's stage-1 reconstruction, then over the category's instances (ssr-spec §6).
+    instance's stage-1 reconstruction, then over the category's instances
+    (docs/reference-behaviour.md#prototype-correspondence).
 
     Attributes:
         seed: The stage's seed (the computation itself is deterministic).
         image_encoder: Image encoder node (``gce.encoders``); ``None`` = the pose section's
-            ``image_encoder`` (ssr-spec §6.4: the same encoder as the observation branch).
+            ``image_encoder`` (the same encoder as the observation branch).
         token_type: Token type the prototype is built from; ``None`` = the pose fusion's
             declared ``prototype_tokens`` (``gce_key`` -> ``key``, ``gce_value`` -> ``value``),
             or ``key`` (the paper's choice) for a fusion that declares none.
@@ -151,7 +156,8 @@ class PrototypesConfig:
             (paper appendix: 224).
         fov_degrees: Field of view of the perspective cameras.
         camera_distance: ρ, camera distance from the origin in units of the box diagonal
-            (ssr-spec §6.2: 1.2-2). The default 1.3 with a 50° field of view keeps the
+            (1.2-2, docs/reference-behaviour.md#prototype-cameras). The default 1.3 with a 50° field
+            of view keeps the
             bounding sphere (radius ≤ 0.5) inside the frame (asin(0.5 / 1.3) = 22.6° < 25°)
             while the object fills most of it.
         light_position: Point light position in the normalised object frame; ``None`` puts

@@ -1,12 +1,14 @@
 """Rendering-free, batched, on-device augmentation (``on_after_batch_transfer``).
 
 Photometric (RGB crops only; kornia), following AG-Pose's training pipeline
-(agpose-spec §3.1): ColorJitter(0.4, 0.4, 0.4, hue 0.3); the HSV boost of ``rgb_add_noise``
+(docs/reference-behaviour.md#colour-augmentation): ColorJitter(0.4, 0.4, 0.4, hue 0.3); the HSV
+boost of ``rgb_add_noise``
 (saturation ×U(1.25, 1.45), value ×U(1.15, 1.35)); sharpen, motion blur and Gaussian blur with
 p 0.2 each; pixel noise σ = randint(15)/255 (p 0.8) or randint(25)/255, plus N(0, 7/255) with
 p 0.2. Each step has a switch / probability in :class:`AugmentConfig`.
 
-3D (points only; agpose-spec §1.4): per sample Δt ~ U(±2 cm)³, Euler angles ~ U(±20°) with
+3D (points only; docs/reference-behaviour.md#in-model-3d-augmentation): per sample Δt ~ U(±2 cm)³,
+Euler angles ~ U(±20°) with
 Δr = Rx·Ry·Rz, Δs ~ U(0.8, 1.2); with c the centroid of the observed points,
 
     p_aug = Δrᵀ (p − c − Δt) / Δs + c,
@@ -16,7 +18,7 @@ similarity ``p_aug = s_A·R_A·p + t_A`` (``aug_rotation`` R_A = Δrᵀ, ``aug_s
 ``aug_translation`` t_A) and ``center`` = c. **The network must centre with
 ``batch["center"]``**, not with the mean of ``points`` (re-centring would cancel Δt, which
 AG-Pose's network does not). :func:`pose_to_camera` maps a pose predicted in the augmented
-frame back to the camera frame (agpose-spec §1.12: R̂ = Δr·r, t̂ = Δt + Δs·Δr·t + c,
+frame back to the camera frame (AG-Pose ``model/Net.py``: R̂ = Δr·r, t̂ = Δt + Δs·Δr·t + c,
 ŝ = Δs·s); labels in the batch are never changed. The un-augmented points stay in
 ``points_camera``. With augmentation off the transform is the identity, so the pose task has
 one code path.

@@ -8,7 +8,8 @@ Registered in ``gce.datasets`` by dataset name (one door, see pyproject):
 resampled per epoch) or stage 2 (partial observed clouds from the pose sample builder, with
 the instance ids of the stage-1 code table), so one recipe ``data`` node serves every stage.
 
-Splits (datasets-and-eval.md §1.1, §2.1): HouseCat6D ``scene*`` / ``val_scene*`` /
+Splits (docs/reference-behaviour.md#housecat6d-layout, #nocs-layout): HouseCat6D ``scene*`` /
+``val_scene*`` /
 ``test_scene*``; NOCS ``train`` and ``test`` (REAL275 = real/test, CAMERA25 = camera/val).
 Validation uses the ``val`` split when the dataset has one and never the test split, so test
 instances never reach training, validation or model selection; the shape stages only see the
@@ -339,9 +340,9 @@ class ShapeConfig(DataConfig):
     Attributes:
         stage: 1 (complete CAD clouds) or 2 (partial observed clouds).
         cloud_points: Points per complete cloud (stage 1; paper: 1024).
-        dense_points: Area-weighted samples FPS draws from (ssr-spec §5.1: ~10k).
+        dense_points: Area-weighted samples FPS draws from (paper appendix: ~10k).
         cloud_frame: ``nocs`` (divided by the box diagonal) or ``metric``.
-        shape_batch_size: Stage-1 batch size (ssr-spec: min(128, #instances)).
+        shape_batch_size: Stage-1 batch size (deep-linear-shapes: min(128, #instances)).
         augment_train: Stage-2 augmentation (default: rotations ≤ 20° with p 0.5).
     """
 

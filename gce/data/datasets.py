@@ -5,7 +5,7 @@
   depth pixels in its crop, filtered when the index is built so batches stay full (the
   filtered instances stay in ``frame_ground_truth`` as misses).
 - :class:`ShapeCloudDataset`: stage-1 complete clouds of the training instances, a fresh FPS
-  subset per epoch (ssr-spec §5.1).
+  subset per epoch (docs/reference-behaviour.md#stage-1-data).
 - :class:`EpochSampler`: yields ``(epoch, index)`` so every sample's randomness is seeded
   from (seed, epoch, index) inside worker processes, and resume is exact.
 
@@ -241,7 +241,9 @@ class PoseDataset(Dataset):
 
 
 class MixedPoseDataset(Dataset):
-    """A fixed per-batch mix of training datasets (AG-Pose CAMERA+REAL, agpose-spec §3.3).
+    """A fixed per-batch mix of training datasets (AG-Pose CAMERA+REAL).
+
+    See docs/reference-behaviour.md#mixed-batches.
 
     Item ``i`` of an epoch belongs to batch ``i // sum(mix)``; its position in the batch picks
     the part (the first ``mix[0]`` positions part 0, ...). Each epoch every part draws

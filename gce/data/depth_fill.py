@@ -1,7 +1,7 @@
 """IP-Basic multiscale depth hole filling, as AG-Pose's ``fill_missing`` runs it.
 
 Reproduces ``fill_in_multiscale`` of IP-Basic (Ku et al., CRV 2018) with the parameters
-AG-Pose uses (agpose-spec §3.1; AG-Pose utils/housecat6d_utils.py and utils/data_utils.py):
+AG-Pose uses (AG-Pose ``utils/housecat6d_utils.py`` and ``utils/data_utils.py``):
 depth in metres, ``max_depth = 3.0`` for the inversion, bins near ≤ 1 m < med ≤ 2 m < far
 with cross kernels 7 / 5 / 3, a 5×5 closing, a 5×5 median, a 9×9 hole fill below each
 column's top pixel, six masked 5×5 dilations, a median and a bilateral blur (σ 0.5 / 2.0),

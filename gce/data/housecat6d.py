@@ -1,4 +1,6 @@
-"""Reader of the HouseCat6D layout, exactly as published (datasets-and-eval.md §1).
+"""Reader of the HouseCat6D layout, exactly as published.
+
+See docs/reference-behaviour.md#housecat6d-layout.
 
 ::
 

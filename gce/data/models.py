@@ -1,7 +1,7 @@
 """CAD model clouds: dense area-weighted surface samples, then farthest-point sampling.
 
 The shape stages and the sample builder need each instance's complete cloud in its
-canonical frame (ssr-spec §5.1: about 10k area-weighted samples per mesh, then FPS to 1024).
+canonical frame (paper appendix: about 10k area-weighted samples per mesh, then FPS to 1024).
 Meshes are read with trimesh. FPS uses
 :func:`gce.geometry.pointops.farthest_point_sample` when that module is importable, and a
 small local loop otherwise (the same greedy algorithm, start index 0).

@@ -1,4 +1,6 @@
-"""Reader of NOCS CAMERA25 / REAL275 in the DPDN/SPD-preprocessed layout (datasets-and-eval §2).
+"""Reader of NOCS CAMERA25 / REAL275 in the DPDN/SPD-preprocessed layout.
+
+See docs/reference-behaviour.md#nocs-layout.
 
 ::
 
@@ -246,7 +248,7 @@ class NOCS(DatasetReader):
         """Per-GT mug handle visibility of a ``_label.pkl`` (ones when the key is absent).
 
         SPD/DPDN test labels copy ``handle_visibility`` from the NOCS results; training labels
-        have none (every handle counts as visible there, datasets-and-eval §2.3).
+        have none (every handle counts as visible there).
         """
         values = labels.get("handle_visibility") if isinstance(labels, dict) else None
         if values is None:

@@ -1,13 +1,14 @@
 """The AG-Pose sample builder: one object of one RGB-D frame → the pose network's input.
 
-Follows AG-Pose provider/housecat6d_dataset.py and provider/nocs_dataset.py (agpose-spec §3.1,
-§3.4; datasets-and-eval.md §1.6): hole-filled depth (:mod:`gce.data.depth_fill`), the square
-crop rule on the 2D box (side a multiple of 40, capped at 440, shifted into the image),
+Follows AG-Pose provider/housecat6d_dataset.py and provider/nocs_dataset.py
+(docs/reference-behaviour.md#crop-and-point-sampling): hole-filled depth
+(:mod:`gce.data.depth_fill`), the square crop rule on the 2D box (side a multiple of 40, capped at
+440, shifted into the image),
 resized to 224 with bilinear interpolation and ImageNet-normalised; N masked pixels with
 valid depth inside the crop, sampled with replacement when there are ≤ N (without otherwise),
 back-projected in metres; training-time point jitter N(0, 1 mm) clipped to ±5 mm; each
 point's pixel index in the resized crop; symmetric classes' rotation label replaced by the
-max-trace member of its y-axis orbit (agpose-spec §2).
+max-trace member of its y-axis orbit (docs/reference-behaviour.md#symmetric-canonicalisation).
 
 Randomness comes from a ``numpy.random.Generator`` the caller seeds from
 ``(seed, epoch, sample index)``, so a resumed run draws the same samples.
@@ -326,7 +327,7 @@ def object_aware_mask(
     model_points: torch.Tensor,
     threshold: float = 0.1,
 ) -> torch.Tensor:
-    """AG-Pose's ``pc_mask`` (NOCS ``obj_aware`` recon loss, agpose-spec §3.3), batched.
+    """AG-Pose's ``pc_mask`` (NOCS ``obj_aware`` recon loss), batched.
 
     ``qo = (p − t)·R / ‖s‖`` are the observed points in NOCS units; a point is kept when its
     nearest model point (``model_points / ‖s‖``) is closer than ``threshold``.

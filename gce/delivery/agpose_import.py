@@ -1,8 +1,9 @@
-"""Import an official AG-Pose checkpoint into gce's ``none``-prior network (issue 7 §3).
+"""Import an official AG-Pose checkpoint into gce's ``none``-prior network.
 
-AG-Pose (Leeiieeo/AG-Pose @ 09daeee, agpose-spec §1, §6, §8) saves ``model.state_dict()`` after
+AG-Pose (Leeiieeo/AG-Pose @ 09daeee, ``utils/solver.py``; docs/reference-behaviour.md#checkpoints)
+saves ``model.state_dict()`` after
 every epoch: a bare ``OrderedDict`` of 641 tensors, frozen DINOv2 included
-(``agpose-checkpoint-format.json``). :func:`import_agpose` rebuilds the same function as a
+(``docs/agpose-checkpoint-format.json``). :func:`import_agpose` rebuilds the same function as a
 :class:`gce.models.gce_pose.GCEPoseNet` with prior ``none`` and fusion ``none`` (Table 2 row 0)
 and AG-Pose's switches:
 
@@ -11,10 +12,13 @@ and AG-Pose's switches:
 - ``image_projection_order: sample_first``: bilinear upsampling before the 384 -> 128
   projection, AG-Pose's order of operations (evaluated at the chosen pixels only);
 - point encoder ``pointnet2_msg`` with ``exclude_near_origin: true`` (the CUDA FPS kernel's
-  near-origin exclusion, agpose-spec §5, §8.6) and ``layout: conv2d`` (AG-Pose's grouping-first
+  near-origin exclusion, docs/reference-behaviour.md#fps-near-origin-exclusion) and
+  ``layout: conv2d`` (AG-Pose's grouping-first
   arithmetic; ``channels_last`` takes the same weights);
-- GAFA keypoint detach and pose-head NOCS detach (the network's defaults, agpose-spec §1.11);
-- loss variant ``agpose`` (object-aware reconstruction mask on REAL275 only, agpose-spec §8.4),
+- GAFA keypoint detach and pose-head NOCS detach (the network's defaults,
+  docs/reference-behaviour.md#gradient-stops);
+- loss variant ``agpose`` (object-aware reconstruction mask on REAL275 only,
+  docs/reference-behaviour.md#ag-pose-loss-quirks),
   for fine-tuning.
 
 Key mapping (AG-Pose -> gce; 641 tensors consumed, 640 loaded, shapes checked):

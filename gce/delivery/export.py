@@ -1,6 +1,6 @@
 """The self-contained model file: ``gce export`` writes it, ``gce.load_model`` reads it.
 
-Issue 8 §2.
+See docs/experiments.md.
 
 The file is a ``torch.save`` of plain data, so it loads with ``torch.load(weights_only=True)``
 (tensors, str, int, float, bool, None, lists and dicts only)::

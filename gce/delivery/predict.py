@@ -1,10 +1,11 @@
 """Pose and size of the objects in your own RGB-D frame: :func:`load_model` and :class:`PoseModel`.
 
-Issue 8 §3. A model file written by ``gce export`` (:mod:`gce.delivery.export`) is rebuilt into the
+A model file written by ``gce export`` (:mod:`gce.delivery.export`) is rebuilt into the
 network it was trained as; :meth:`PoseModel.predict` turns one RGB-D frame, its camera matrix
 and one mask per object into the network's samples with the dataset's own sample builder
 (:func:`gce.data.sample.build_sample`: hole-filled depth, AG-Pose's square crop rule,
-back-projection, the N-point choice; agpose-spec §3.1), batches them on the model's device
+back-projection, the N-point choice; docs/reference-behaviour.md#crop-and-point-sampling), batches
+them on the model's device
 without augmentation (the test-time path of :mod:`gce.data.augment`) and returns camera-frame
 poses, as the pose task's test step does (paper §3.4).
 

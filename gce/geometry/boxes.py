@@ -2,7 +2,7 @@
 
 The arithmetic follows NOCS_CVPR2019 ``utils.py`` (``get_3d_bbox``, ``transform_coordinates_3d``,
 ``compute_3d_iou_new``) operation by operation, batched, so that results are bit-identical to
-the reference on the same machine (see ``reference/datasets-and-eval.md`` §3.1 step 3):
+the reference on the same machine (docs/reference-behaviour.md#iou-variants):
 
 * corners are ``size / 2`` with signs in the order (+,+,+), (+,+,−), (−,+,+), (−,+,−),
   (+,−,+), (+,−,−), (−,−,+), (−,−,−) over (x, y, z), mapped by the full 4×4 ``[s·R | t]``;

@@ -1,7 +1,7 @@
 """Pinhole camera: intrinsics, back-projection of depth pixels and projection of 3D points.
 
 The pixel convention is the one every HouseCat6D / NOCS loader uses
-(datasets-and-eval.md §1.2, agpose-spec §3.1): column ``u``, row ``v``, no half-pixel offset,
+(docs/reference-behaviour.md#pixel-grid): column ``u``, row ``v``, no half-pixel offset,
 
     x = (u - cx)·z/fx,   y = (v - cy)·z/fy,   z = depth.
 

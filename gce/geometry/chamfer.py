@@ -1,7 +1,8 @@
 """Chamfer distances between point clouds: nearest neighbours, chunked to bound memory.
 
 - :func:`chamfer_distance`: the **squared, two-way, mean** chamfer distance of the deep linear
-  shape model's loss (ssr-spec §2.1) and of the paper's reconstruction metric (appendix,
+  shape model's loss (docs/reference-behaviour.md#chamfer-distance) and of the paper's
+  reconstruction metric (appendix,
   "Evaluation on Instance Reconstruction"):
   ``mean_{p∈x} min_{q∈y} ‖p−q‖² + mean_{q∈y} min_{p∈x} ‖p−q‖²`` (no ½, no square root).
 - :func:`one_sided_chamfer`: the **unsquared, one-directional** mean distance the pose losses
@@ -132,7 +133,9 @@ def chamfer_distance(
     reduction: str = "mean",
     max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> Tensor:
-    """Squared two-way mean chamfer distance (ssr-spec §2.1; paper appendix, CD metric).
+    """Squared two-way mean chamfer distance (paper appendix, CD metric).
+
+    See docs/reference-behaviour.md#chamfer-distance.
 
     ``CD(x, y) = mean_{p∈x} min_{q∈y} ‖p−q‖² + mean_{q∈y} min_{p∈x} ‖p−q‖²``. Symmetric, zero
     for identical sets, invariant to the order of the points.

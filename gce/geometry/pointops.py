@@ -1,7 +1,8 @@
 """PointNet++ point operations in pure PyTorch: FPS, ball query, grouping, kNN, 3-NN interpolation.
 
 These replace the ``pointnet2._ext`` CUDA extension that AG-Pose (and most category-level pose
-code) depends on, on any device, with the kernel semantics listed in agpose-spec §5:
+code) depends on, on any device, with the kernel semantics of
+docs/reference-behaviour.md#point-operations:
 
 - farthest point sampling starts at a given index (0 in the kernel), keeps a running minimum of
   squared distances initialised to 1e10 and takes the argmax each step;

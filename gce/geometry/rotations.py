@@ -2,11 +2,12 @@
 
 - 6D <-> matrix (Zhou et al., CVPR 2019: the first two columns, Gram-Schmidt);
 - axis-angle <-> matrix (kornia);
-- Euler ``Rx·Ry·Rz`` as AG-Pose's augmentation draws it (agpose-spec §1.4);
+- Euler ``Rx·Ry·Rz`` as AG-Pose's augmentation draws it
+  (docs/reference-behaviour.md#in-model-3d-augmentation);
 - uniformly random rotations;
 - :func:`canonicalize_symmetric_y`: the max-trace member of the y-axis symmetry orbit
   ``{R·R_y(θ)}`` that AG-Pose uses as the training label of bottle / can / glass (HouseCat6D)
-  and bottle / bowl / can (NOCS) (agpose-spec §2).
+  and bottle / bowl / can (NOCS) (docs/reference-behaviour.md#symmetric-canonicalisation).
 
 All functions take batched tensors ``(..., 3, 3)`` except :func:`canonicalize_symmetric_y`,
 which also accepts a single numpy matrix (the sample builder runs in numpy).
@@ -134,7 +135,7 @@ def canonicalize_symmetric_y(rotation: np.ndarray | Tensor) -> np.ndarray | Tens
     """The member of ``{R·R_y(θ)}`` with maximum trace, as AG-Pose labels symmetric classes.
 
     ``R' = R·S`` with ``S = [[c, 0, -s], [0, 1, 0], [s, 0, c]]``, ``c ∝ R00 + R22`` and
-    ``s ∝ R02 - R20`` (agpose-spec §2; provider/*_dataset.py). When both are zero (the y axis
+    ``s ∝ R02 - R20`` (AG-Pose ``provider/*_dataset.py``). When both are zero (the y axis
     is flipped, every member has the same trace) ``R`` is returned unchanged.
 
     Args:

@@ -1,6 +1,6 @@
 """The NOCS / HouseCat6D category-level pose protocol: result-file IO, mAP, tables, ``PoseMAP``.
 
-Public entry points (``reference/datasets-and-eval.md`` §3–4):
+Public entry points (docs/reference-behaviour.md#evaluation):
 
 * :func:`gce.metrics.evaluate.evaluate_path` / :func:`~gce.metrics.evaluate.evaluate_results`
   score result pickles / in-memory results and return

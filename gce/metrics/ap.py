@@ -1,7 +1,7 @@
 """All-points (VOC) average precision as the NOCS protocol computes it.
 
-Mirrors NOCS ``compute_ap_from_matches_scores`` (``reference/datasets-and-eval.md`` §3.1
-step 8) operation by operation: float64 precision, recall cast to **float32** before the
+Mirrors NOCS ``compute_ap_from_matches_scores`` (docs/reference-behaviour.md#ap-and-float32-recall)
+operation by operation: float64 precision, recall cast to **float32** before the
 division by the GT count, padding, right-to-left precision envelope, and ``np.sum`` (pairwise)
 over the recall steps. TP, FP, TP over 3 GTs therefore gives 0.5555555721124013, not 5/9.
 """

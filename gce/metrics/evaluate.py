@@ -1,6 +1,6 @@
 """Library entry point of the evaluation: score per-image results with a protocol.
 
-Reproduces AG-Pose's ``compute_independent_mAP`` (``reference/datasets-and-eval.md`` §3.1–3.3):
+Reproduces AG-Pose's ``compute_independent_mAP`` (docs/reference-behaviour.md#evaluation):
 per-class greedy matching (:mod:`gce.metrics.matching`), all-points AP with float32 recall
 (:mod:`gce.metrics.ap`), the mean over classes excluding background (an absent class counts
 0, or NaN when it has predictions but no GT), 360° / 100 cm appended to the grids, and the pose

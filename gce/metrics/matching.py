@@ -1,6 +1,6 @@
 """Per-class pair geometry and greedy matching of the NOCS protocol, vectorised.
 
-``reference/datasets-and-eval.md`` §3.1 steps 1–7. Each image's predictions and GTs are split by
+docs/reference-behaviour.md#protocol-steps, steps 1–7. Each image's predictions and GTs are split by
 class into *blocks*. For every same-class (prediction, GT) pair the 3D IoU (float32, per IoU
 variant) and the pose errors (degrees, cm; float64) are computed once, batched over the whole
 result set with the reference's arithmetic (:mod:`gce.geometry.boxes`; stacked ``matmul`` /

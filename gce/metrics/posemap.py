@@ -2,7 +2,7 @@
 
 Validation and test of the pose task use it. Each ``update`` carries one or more images, each
 with an *image key* (e.g. ``test_scene1/000000``) and a standard result dict
-(``reference/datasets-and-eval.md`` §4). ``compute`` gathers the images of all processes, sorts
+(docs/reference-behaviour.md#result-files). ``compute`` gathers the images of all processes, sorts
 them by key (as ``gce evaluate`` sorts the files :func:`gce.metrics.results_io.write_result`
 writes, ``<key>.pkl``) and runs :func:`gce.metrics.evaluate.evaluate_results`, so the numbers are
 identical on 1 or N processes and equal to ``gce evaluate`` on the written result files.

@@ -1,4 +1,4 @@
-"""Per-dataset evaluation protocols as data (``reference/datasets-and-eval.md`` §3.2–3.3).
+"""Per-dataset evaluation protocols as data (docs/reference-behaviour.md#protocol-grids).
 
 A protocol names the classes in id order (id 0 = background is implicit), the classes whose
 pose is evaluated as symmetric about y (20-step IoU search, y-axis rotation error), the class

@@ -1,7 +1,7 @@
 """Reading, validating and writing standard per-image result pickles.
 
 The format is the one NOCS / SPD / DPDN / VI-Net / AG-Pose / SecondPose write: one pickle per
-image holding a dict of numpy arrays (``reference/datasets-and-eval.md`` §4). Result pickles are
+image holding a dict of numpy arrays (docs/reference-behaviour.md#result-files). Result pickles are
 untrusted input, so they are read with :mod:`gce.safe_pickle` (numpy arrays and builtin
 containers only). Malformed input (a missing key, mismatched lengths, wrong shapes, a last RT
 row that is not ``[0, 0, 0, 1]``, an empty folder) raises :class:`~gce.errors.UserError` naming

@@ -1,7 +1,7 @@
 """Deterministic synthetic result sets for examples, tests and the evaluation benchmark.
 
-Generates per-image result dicts in the standard format (``reference/datasets-and-eval.md``
-§4): GT boxes ``[s·R | t]`` with unit-norm extents, and predictions that are noisy copies of the
+Generates per-image result dicts in the standard format (docs/reference-behaviour.md#result-files):
+GT boxes ``[s·R | t]`` with unit-norm extents, and predictions that are noisy copies of the
 GTs (so they match at various IoU / pose thresholds) plus the cases an evaluator must handle:
 duplicates, wrong-class predictions, background false positives, missed GTs, images with no GT
 or no prediction, mugs with handle visibility 0 and 1, and optionally tied scores.

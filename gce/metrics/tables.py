@@ -2,7 +2,7 @@
 
 Every table names the protocol, the IoU variant (also used for the IoU-0.1 pose pre-filter) and
 the symmetry table in its header, because the same predictions score very differently under
-the legacy and corrected IoU (``reference/datasets-and-eval.md`` §3.4).
+the legacy and corrected IoU (docs/reference-behaviour.md#what-changes-the-numbers).
 """
 
 from __future__ import annotations

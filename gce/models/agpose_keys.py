@@ -1,6 +1,6 @@
 """How AG-Pose checkpoint keys map onto gce's keypoint core and heads.
 
-Reference: ``agpose-checkpoint-format.json`` (the official state-dict layout).
+Reference: ``docs/agpose-checkpoint-format.json`` (the official state-dict layout).
 
 The five blocks below mirror AG-Pose's module trees exactly: inside each block every parameter
 and buffer has AG-Pose's relative name, shape and layout (``Conv1d`` weights ``(out, in, 1)``,

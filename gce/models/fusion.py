@@ -7,7 +7,8 @@ semantic shape reconstruction P_global (B, I, 3) and its semantic features c_sem
   geometry features of the reconstruction and ``C - geometry_dim`` channels of semantics
   projected by a per-point linear map (as AG-Pose projects DINOv2 tokens 384 -> 128; the paper
   concatenates both, and the shared projection below needs both streams equally wide,
-  agpose-spec §7.4). With geometry off, the semantics fill all C channels; with semantics off,
+  docs/reference-behaviour.md#gce-fusion-slot). With geometry off, the semantics fill all C
+  channels; with semantics off,
   the geometry does.
 - F_kpt' = [F_kpt | PE_kpt(P_kpt)],  F_global' = [F_global | PE_global(P_global)]  (eq. 10):
   two separate learnable positional encodings, since keypoints live in the (augmented) camera

@@ -1,4 +1,4 @@
-"""Geometric-Aware Feature Aggregator, GAFA (paper §3.1; agpose-spec §1.7).
+"""Geometric-Aware Feature Aggregator, GAFA (paper §3.1; docs/reference-behaviour.md#gafa).
 
 Each block enriches keypoint features with (1) their k nearest observed points — neighbour
 features plus a relative positional encoding, weighted by ``softmax(cosine / τ)`` over the k
@@ -8,7 +8,8 @@ keypoints: an absolute PE of each keypoint, the mean over all keypoints j of a P
 stage is residual with a ReLU. Two blocks, k = 16 then 32, width 256. The per-point features are
 the same raw features for both blocks.
 
-Gradient stop (agpose-spec §1.11): the keypoint positions enter GAFA detached (AG-Pose passes
+Gradient stop (docs/reference-behaviour.md#gradient-stops): the keypoint positions enter GAFA
+detached (AG-Pose passes
 ``kpt_3d.detach()``); :attr:`GeometricAwareFeatureAggregator.Config.detach_keypoints` keeps it.
 
 Exact reformulations (same function, different evaluation order; outputs agree to float

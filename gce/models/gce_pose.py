@@ -1,8 +1,9 @@
 """The GCE-Pose network (paper §3, Fig. 2): AG-Pose's keypoint core with the GCE fusion.
 
-Forward pass, per object (agpose-spec §1, §7.3):
+Forward pass, per object (AG-Pose ``model/Net.py``; docs/reference-behaviour.md#gce-fusion-slot):
 
-1. Centre the (augmented) observed points on ``center`` (agpose-spec §1.2).
+1. Centre the (augmented) observed points on ``center``
+   (docs/reference-behaviour.md#centring-and-outputs).
 2. Robust partial features (§3.1): PointNet++ geometry (C1 = 128) ⊕ image tokens at the
    points projected to C2 = 128 (:class:`~gce.models.image_features.PointImageFeatures`,
    computed at the chosen pixels only) → F_partial (B, N, C = 256), geometry first.
@@ -168,7 +169,7 @@ class GCEPoseNet(nn.Module):
 
         Args:
             points: ``(B, N, 3)`` observed points in the input frame (augmented in training).
-            center: ``(B, 3)`` the centroid to subtract (agpose-spec §1.2).
+            center: ``(B, 3)`` the centroid to subtract.
             image: ``(B, C_in, S, S)`` the image encoder's input crop.
             choose: ``(B, N)`` int64 pixel index of each point in the ``S x S`` crop.
             category: ``(B,)`` int64 class ids.

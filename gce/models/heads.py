@@ -1,7 +1,7 @@
 """Prediction heads after the keypoint features: NOCS, partial-cloud reconstruction, pose/size.
 
 Paper §3.4 (NOCS after the self-attention module and MLP, reconstruction module) and §3.5
-(pose and size regression), in AG-Pose's implementation (agpose-spec §1.8-1.11):
+(pose and size regression), in AG-Pose's implementation (``model/Net_modules.py``):
 
 - :class:`NOCSPredictor`: ``nocs_mlp`` (Conv1d+BN) -> 2 pre-LN self-attention blocks ->
   ``atten_mlp`` with one ``3 x 64``-bin head per category; softmax over the bins of each axis,
@@ -17,7 +17,8 @@ Paper §3.4 (NOCS after the self-attention module and MLP, reconstruction module
   ``Ortho6d2Mat``), translation relative to the observed points' centroid, absolute metric
   size (no category prior).
 
-Gradient stops (agpose-spec §1.11): the pose head takes the keypoint NOCS detached
+Gradient stops (docs/reference-behaviour.md#gradient-stops): the pose head takes the keypoint NOCS
+detached
 (:attr:`PoseSizeEstimator.Config.detach_nocs`); the keypoint positions are *not* detached in
 the reconstructor or the pose head. Parameter names follow AG-Pose (``nocs_mlp.0``,
 ``self_attn_layer.attn_blocks.{b}``, ``estimator.rotation_estimator.4``, ...), see

@@ -1,6 +1,7 @@
 """Per-point image features: AG-Pose's upsample -> project -> gather, at the chosen pixels only.
 
-AG-Pose (agpose-spec §1.3, §6, §8.8; ``model/Net.py``) turns the ViT's ``(B, C, h, w)`` patch
+AG-Pose (``model/Net.py``; docs/reference-behaviour.md#image-features) turns the ViT's
+``(B, C, h, w)`` patch
 tokens into per-point features by
 
 1. ``F.interpolate(tokens, size=(H, W), mode="bilinear", align_corners=False)`` with

@@ -1,4 +1,6 @@
-"""Instance-Adaptive Keypoint Detector, IAKD (paper §3.1; agpose-spec §1.6).
+"""Instance-Adaptive Keypoint Detector, IAKD (paper §3.1).
+
+See docs/reference-behaviour.md#keypoint-detector.
 
 Learnable queries ``Q0`` (M x C, xavier-normal, shared by all categories) pass through a stack
 of pre-LN blocks (cross-attention over the N per-point features, self-attention among the

@@ -19,10 +19,10 @@
   to the nearest point of ``P*``;
 - ``L_nocs``: Smooth-L1 (β = 0.1, summed over xyz, mean over keypoints) between the predicted
   keypoint NOCS and the GT-pose projection of the *non-detached* predicted keypoints
-  (agpose-spec §1.11: the loss moves its own target);
+  (the loss moves its own target, docs/reference-behaviour.md#gradient-stops);
 - ``L_pose = ‖R_gt - R‖_F + ‖t_gt - t‖₂ + ‖s_gt - s‖₂``, averaged over the batch.
 
-**AG-Pose** (agpose-spec §2, ``variant="agpose"``):
+**AG-Pose** (``variant="agpose"``, docs/reference-behaviour.md#ag-pose-loss-quirks):
 ``0.3·pose + 2·nocs + 2·cd + 10·diversity + 15·recon + 1·delta`` with the column-wise rotation
 distance, the unmasked keypoint→points distance, ``mean_{i≠j} max(0, 1 - d_ij / 0.01 m)``, the
 symmetric (½ + ½) reconstruction chamfer restricted to ``P*`` only when ``object_aware`` (NOCS:

@@ -1,13 +1,14 @@
-"""The stage-1 curriculum: prototype → scale → basis_1 … basis_D (paper appendix; ssr-spec §3).
+"""The stage-1 curriculum: prototype → scale → basis_1 … basis_D (paper appendix).
 
 The paper follows Loiseau et al.: optimise the prototype first, then add the deformation basis
-vectors one at a time. As the issue and ssr-spec §5.2 recommend, the anisotropic scale gets its
+vectors one at a time. In gce the anisotropic scale gets its
 own phase between the two (Loiseau activates alignment before the fields).
 
 A phase ends on a **loss plateau** — ``patience`` consecutive epochs without a relative
 improvement of more than ``tolerance`` over the best loss so far, the best carried across
 phases as in Loiseau's ``auto`` activator but with a real tolerance (Loiseau's parser turns
-its 1e-4 into 0, ssr-spec §3.3) — or at a per-phase epoch cap (ssr-spec §5.2: about 100
+its 1e-4 into 0, docs/reference-behaviour.md#stage-1-curriculum) — or at a per-phase epoch cap
+(about 100
 epochs, so every basis is active by epoch ~600 of 1000). The last phase runs to the end.
 Every phase start is recorded (:attr:`PlateauCurriculum.history`) and every epoch loss
 (:attr:`PlateauCurriculum.losses`), so the schedule can be logged and stored with the artifact.

@@ -1,4 +1,4 @@
-"""Prototype initialisation of the deep linear shape model (paper appendix; ssr-spec §5.2).
+"""Prototype initialisation of the deep linear shape model (paper appendix).
 
 The paper initialises each prototype c^k "using the K-Means++ algorithm". With one prototype
 per category, shape-level k-means++ (Loiseau's ``kmeans++`` sampler) degenerates to one random

@@ -1,4 +1,4 @@
-"""The deep linear shape model of GCE-Pose (paper §3.2 eq. 4, appendix; ssr-spec §1, §5).
+"""The deep linear shape model of GCE-Pose (paper §3.2 eq. 4, appendix).
 
 For every category k the model holds a prototype ``c^k`` (I × 3), D deformation basis vectors
 ``v^k`` (D × I × 3) and, through the codes given to :meth:`DeepLinearShapeModel.forward`, an
@@ -12,17 +12,18 @@ prototype ``c_sem``, I × C) attach to any reconstruction (:meth:`set_features`)
 - Basis: **point-wise free vectors (D × I × 3), as the paper's appendix states** (the
   default, initialised at zero so activating one leaves U unchanged); Loiseau's parametric
   fields ``v_d = f_d(c)`` (a per-point MLP 3→128→128→128→3 per basis, last layer N(0, 0.01²),
-  ssr-spec §1.3) are the ``basis="parametric"`` option.
+  deep-linear-shapes ``dlm/models/linearshapemodel.py``) are the ``basis="parametric"`` option.
 - Scale: a positive parametrisation of a raw value ``r`` (``exp``: s = exp(r); ``softplus``:
   s = softplus(r + log(e − 1))); both give s = 1 at r = 0. No translation (inputs are centred).
-- Curriculum state (ssr-spec §3): per category, whether the scale is active and how many basis
+- Curriculum state (:mod:`gce.models.shape_curriculum`): per category, whether the scale is active
+  and how many basis
   vectors are (the first ``D_act``). An inactive scale is 1 and an inactive basis vector
   contributes nothing, so neither receives a gradient. The prototype is always trained.
 - :class:`InstanceCodes`: the per-instance codes ``(a, r)`` of stage 1 as learnable
-  embeddings (an auto-decoder, ssr-spec §5.3 option C; the issue's choice for stage 1).
+  embeddings (an auto-decoder, docs/reference-behaviour.md#per-instance-codes).
 - :func:`normalise_basis`, :func:`fold_mean_code` and :func:`fold_mean_scale`: exact
-  reparametrisations (U does not change) that fix the gauge freedoms ``a/α · αv`` (ssr-spec
-  §5.3) and ``s/m ⊙ (m ⊙ c + Σ a m ⊙ v)`` before the codes become stage-2 targets.
+  reparametrisations (U does not change) that fix the gauge freedoms ``a/α · αv`` and
+  ``s/m ⊙ (m ⊙ c + Σ a m ⊙ v)`` before the codes become stage-2 targets.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ class ParametricFields(nn.Module):
     """Loiseau's parametric deformation fields ``v_d = f_d(c)``, one MLP per (category, basis).
 
     Each ``f_d`` is a per-point MLP (ReLU between layers, none after the last) whose last
-    layer starts as N(0, std²) so ``v_d ≈ 0`` at the start (ssr-spec §1.3). The K × D MLPs are
+    layer starts as N(0, std²) so ``v_d ≈ 0`` at the start (as in deep-linear-shapes). The K × D
+    MLPs are
     evaluated together with batched weights.
 
     Args:
@@ -268,7 +270,7 @@ class InstanceCodes(nn.Module):
 
 
 def normalise_basis(basis: Tensor, codes: Tensor, eps: float = 1e-12) -> tuple[Tensor, Tensor]:
-    """Rescale each basis vector to unit RMS point norm, the codes by the inverse (ssr-spec §5.3).
+    """Rescale each basis vector to unit RMS point norm, the codes by the inverse.
 
     ``v_d ← v_d / ρ_d``, ``a_d ← a_d · ρ_d`` with ``ρ_d = sqrt(mean_i ‖v_d(i)‖²)``; U is
     unchanged. A zero basis vector is left as it is.
@@ -287,7 +289,7 @@ def normalise_basis(basis: Tensor, codes: Tensor, eps: float = 1e-12) -> tuple[T
 
 
 def fold_mean_code(prototype: Tensor, basis: Tensor, codes: Tensor) -> tuple[Tensor, Tensor]:
-    """Fold the mean code into the prototype (ssr-spec §5.3); U is unchanged.
+    """Fold the mean code into the prototype; U is unchanged.
 
     ``c ← c + Σ_d mean(a_d) v_d``, ``a ← a − mean(a)``.
 

@@ -1,19 +1,22 @@
 """Ray-cast RGB-D renderer over trimesh + embreex, for SynthCat and the semantic prototypes.
 
 One ray per pixel through a pinhole camera in the OpenCV convention (x right, y down, z
-forward). The first hit gives, exactly (no back-projection error, ssr-spec §6.5): the 3-D point,
+forward). The first hit gives, exactly (no back-projection error,
+docs/reference-behaviour.md#rendering): the 3-D point,
 z-depth, the hit object's instance id, the hit face and its part id. Colour is simple shading
 with one point light, ``albedo · (ambient + diffuse · max(0, n·l)) + specular · (n·h)^shininess``
-(PyTorch3D-like defaults, ssr-spec §6.5), double-sided. ``untextured=True`` ignores face colours
+(PyTorch3D-like defaults), double-sided. ``untextured=True`` ignores face colours
 and textures (a uniform grey albedo): the untextured renders of the paper's semantic-prototype
 construction (GCE-Pose appendix, "for each object instance without texture").
 
 Pixel convention: by default pixel (u, v) is sampled at ``u + pixel_offset`` with
 ``pixel_offset = 0``, so that HouseCat6D's back-projection ``x = (u - cx)·z/fx`` (no half-pixel
-offset, datasets-and-eval §1.2) lands exactly on the ray's hit; pass ``pixel_offset=0.5`` for
-the pixel-centre convention of ssr-spec §6.2.
+offset, docs/reference-behaviour.md#pixel-grid) lands exactly on the ray's hit; pass
+``pixel_offset=0.5`` for
+the pixel-centre convention of the semantic-prototype renders.
 
-Embree is required: trimesh's pure-NumPy fallback takes ~160 s per 640×480 frame (env-notes §6),
+Embree is required: trimesh's pure-NumPy fallback takes ~160 s per 640×480 frame
+(docs/reference-behaviour.md#ray-casting-speed),
 so a missing ``embreex`` is an error, never a silent fallback.
 """
 
@@ -197,7 +200,7 @@ def look_at(
     """Camera-to-world pose of an OpenCV camera at ``eye`` looking at ``target``.
 
     Forward f = normalise(target - eye), right r = normalise(f × up), true up u' = r × f; the
-    camera axes are (r, -u', f) (ssr-spec §6.2).
+    camera axes are (r, -u', f) (docs/reference-behaviour.md#prototype-cameras).
 
     Args:
         eye: (3,) camera centre in the world.
@@ -448,7 +451,7 @@ def render(
 def cube_corner_cameras(
     distance: float, width: int, height: int, fov_degrees: float, pixel_offset: float = 0.5
 ) -> list[Camera]:
-    """The 8 cube-corner cameras of the semantic-prototype renders (ssr-spec §6.2).
+    """The 8 cube-corner cameras of the semantic-prototype renders (paper §3.2).
 
     Centres C_m = distance · σ_m / √3 for σ_m ∈ {-1, 1}³, each looking at the origin with world
     up +y.
@@ -458,7 +461,8 @@ def cube_corner_cameras(
         width: Image width.
         height: Image height.
         fov_degrees: Horizontal field of view.
-        pixel_offset: Sub-pixel sample position (0.5 = pixel centres, as ssr-spec §6.2).
+        pixel_offset: Sub-pixel sample position (0.5 = pixel centres,
+        docs/reference-behaviour.md#rendering).
 
     Returns:
         Eight cameras.

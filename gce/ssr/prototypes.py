@@ -1,6 +1,7 @@
 """Semantic prototypes c_sem: render, encode, lift, kNN-aggregate, average (paper §3.2).
 
-Paper §3.2 "Semantic Prototype Construction" (eq. 9) and appendix, ssr-spec §6. For every
+Paper §3.2 "Semantic Prototype Construction" (eq. 9) and appendix,
+docs/reference-behaviour.md#semantic-prototypes. For every
 training CAD model j of category k:
 
 1. the mesh, normalised to unit box diagonal (the stage-1 NOCS frame), is ray-cast from the
@@ -10,12 +11,14 @@ training CAD model j of category k:
    prototype, ``value`` for its ablation, Table 3);
 3. each hit pixel's feature -- the token map bilinearly upsampled to pixel resolution
    (``align_corners=False``, :func:`gce.models.image_features.sample_upsampled`) -- is lifted
-   to the pixel ray's exact hit point (no depth back-projection error, ssr-spec §6.5);
+   to the pixel ray's exact hit point (no depth back-projection error,
+   docs/reference-behaviour.md#rendering);
 4. every point i of the instance's stage-1 reconstruction ``U_j = s̄_j ⊙ (c + Σ ā_d v_d)``
    gets the mean of its k = 200 nearest lifted features (eq. 9; scipy ``cKDTree``);
 5. ``c_sem^k[i]`` is the uniform mean of ``S_j[i]`` over the category's instances.
 
-Row i of c_sem is tied to prototype point i (ssr-spec §6.3): the linear model never permutes
+Row i of c_sem is tied to prototype point i (docs/reference-behaviour.md#prototype-correspondence):
+the linear model never permutes
 points, so stage 2's reconstruction inherits c_sem row by row.
 
 On-disk format (a directory), version :data:`FORMAT_VERSION` = 1:
@@ -144,7 +147,8 @@ def load_instance_mesh(reader: Any, model_id: str, category: int, frame: str) ->
 
     Stage 1's ``nocs`` clouds are the stored-frame surface samples divided by the norm of
     :meth:`~gce.data.reader.DatasetReader.model_size`; the mesh gets the same division, so the
-    lifted points and the stage-1 reconstruction live in one frame (ssr-spec §6.4).
+    lifted points and the stage-1 reconstruction live in one frame
+    (docs/reference-behaviour.md#stage-1-data).
 
     The mesh comes from ``reader.model_mesh(model_id)`` (a :class:`trimesh.Trimesh` in the
     frame of the reader's model clouds) when the reader has that method, else from the file
@@ -539,7 +543,9 @@ def build_prototypes(
     stage1_hash: str | None = None,
     log: Callable[[str], None] | None = None,
 ) -> SemanticPrototypes:
-    """Compute c_sem for every category of a stage-1 artifact (ssr-spec §6.1-6.2).
+    """Compute c_sem for every category of a stage-1 artifact.
+
+    See docs/reference-behaviour.md#semantic-prototypes.
 
     Args:
         stage1: A :class:`~gce.ssr.stage1_artifact.Stage1Artifact`; its code table lists the

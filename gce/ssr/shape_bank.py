@@ -21,7 +21,7 @@ keeps it outside the network's module tree, so the network's ``.to`` does not re
 
 Input convention of ``reconstruct``: the observed cloud **centred, in metres, in camera
 orientation** (what stage 2 trained on; the pose network passes its un-augmented centred
-cloud). :meth:`ShapeBank.semantic_reconstruct` is the user-facing API of issue 6 §4,
+cloud). :meth:`ShapeBank.semantic_reconstruct` is the user-facing API,
 ``(partial points, category) → (points I × 3, semantic features I × C)``; it centres its input.
 
 :func:`load_shape_bank` builds the bank from the pipeline's input artifacts.

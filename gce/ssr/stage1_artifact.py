@@ -1,6 +1,7 @@
 """The stage-1 artifact: per-category shape models and the per-instance code table.
 
-ssr-spec §5.3 option A's storage: per category the frozen prototype c (I × 3) and basis
+The stored form of the codes (docs/reference-behaviour.md#per-instance-codes): per category the
+frozen prototype c (I × 3) and basis
 V (D × I × 3, parametric fields evaluated once), the scale parametrisation, and the table
 instance → (ā ∈ R^D, s̄ ∈ R³, chamfer). It is read without Lightning by the prototypes step,
 stage 2 and the priors.

@@ -1,4 +1,6 @@
-"""The stage-2 artifact: the trained shape-code regressor (paper §3.2; ssr-spec §5.4).
+"""The stage-2 artifact: the trained shape-code regressor (paper §3.2).
+
+See docs/reference-behaviour.md#stage-2.
 
 Read without Lightning by the shape bank the pose priors use (:mod:`gce.ssr.shape_bank`).
 

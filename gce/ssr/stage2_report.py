@@ -1,6 +1,6 @@
 """Stage-2 validation report: reconstruction from partial clouds vs the prototype alone.
 
-Issue 6's "Done when": stage 2's reconstruction of held-out views must beat the category
+The acceptance check of stage 2: its reconstruction of held-out views must beat the category
 prototype c^k (the mean-shape prior). For every instance of the validation split (``val``:
 new views of training instances or validation-only instances, never a test scene) the
 chamfer distance — squared, two-way, mean over points, ×10⁻³, NOCS space as the paper's

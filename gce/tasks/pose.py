@@ -5,7 +5,8 @@ Thin glue over :class:`~gce.models.gce_pose.GCEPoseNet` and
 
 - training: the batch arrives augmented (:mod:`gce.data.augment`); the network predicts in the
   augmented frame; predictions are mapped back to the camera frame before the loss, as
-  AG-Pose does (agpose-spec §1.12). A non-finite loss stops training naming the step and term.
+  AG-Pose does (docs/reference-behaviour.md#centring-and-outputs). A non-finite loss stops training
+  naming the step and term.
 - optimiser: Adam with a per-iteration CyclicLR ``triangular2`` schedule, 2e-5 <-> 5e-4,
   half-cycle = total steps / 6 (AG-Pose's 14,250 iterations at 150 epochs on HouseCat6D).
 - validation / test: per-image result dicts in the standard format, scored by
@@ -204,7 +205,7 @@ class PoseTask(pl.LightningModule):
         self.val_metric.reset()
         self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, rank_zero_only=True)
 
-    # ------------------------------------------- validation figures (gce.viz.overlays, issue 7 §3)
+    # ------------------------------------------- validation figures (gce.viz.overlays)
     validation_image_frames: int = 2
     """Validation frames drawn at every validation epoch end (0: none)."""
 

@@ -6,10 +6,12 @@ training CAD models by minimising the squared two-way mean chamfer distance, wit
 curriculum prototype → scale → basis vectors one at a time (:mod:`gce.models.shape_curriculum`),
 Adam at 1e-3 for 1000 epochs (the recipe value; demo recipes use fewer).
 
-Per-instance codes (a, s) are learnable embeddings (an auto-decoder; ssr-spec §5.3 option C, the
-issue's choice), so each instance's codes are its optimal codes ā, s̄ when training ends. The
+Per-instance codes (a, s) are learnable embeddings (an auto-decoder,
+docs/reference-behaviour.md#per-instance-codes), so each instance's codes are its optimal codes ā,
+s̄ when training ends. The
 exported artifact (:mod:`gce.ssr.stage1_artifact`) stores them in the option-A table with each
-instance's chamfer, after the exact gauge-fixing reparametrisations of ssr-spec §5.3.
+instance's chamfer, after the exact gauge-fixing reparametrisations of
+docs/reference-behaviour.md#per-instance-codes.
 
 Batch contract (``gce.data.datamodules.ShapeDataModule``, stage 1): ``points (B, M, 3)``
 float complete canonical clouds (NOCS frame by default: centred on the box, divided by the

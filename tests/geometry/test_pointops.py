@@ -1,4 +1,4 @@
-"""Point ops against simple loops transcribing the pointnet2 kernels (agpose-spec §5)."""
+"""Point ops against simple loops transcribing the pointnet2 kernels (AG-Pose)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """A deliberately simple second implementation of the protocol, with plain loops.
 
 Transcribed step by step from the reference (NOCS_CVPR2019 utils.py / DPDN / AG-Pose
-``compute_independent_mAP``; reference/datasets-and-eval.md §3.1-3.3), one pair at a time,
+``compute_independent_mAP``; docs/reference-behaviour.md#protocol-steps), one pair at a time,
 so that the vectorised gce implementation can be cross-checked against it.
 """
 

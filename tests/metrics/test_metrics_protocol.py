@@ -1,4 +1,4 @@
-"""Hand-computed cases of the protocol (reference/datasets-and-eval.md §3)."""
+"""Hand-computed cases of the protocol (docs/reference-behaviour.md#evaluation)."""
 
 import json
 import math

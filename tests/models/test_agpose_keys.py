@@ -1,4 +1,4 @@
-"""The core blocks reproduce AG-Pose's state-dict layout (agpose-checkpoint-format.json)."""
+"""The core blocks reproduce AG-Pose's state-dict layout (docs/agpose-checkpoint-format.json)."""
 
 from __future__ import annotations
 

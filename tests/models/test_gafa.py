@@ -12,7 +12,7 @@ TINY = GeometricAwareFeatureAggregator.Config(dim=16, neighbours=(4, 6))
 
 
 def _literal_block(block: GAFABlock, kpt_f, kpt_xyz, pts_f, pts) -> torch.Tensor:
-    """AG-Pose's GAFA_block.forward, evaluated term by term as in agpose-spec §1.7."""
+    """AG-Pose's GAFA_block.forward, evaluated term by term."""
     dist = torch.norm(kpt_xyz.unsqueeze(2) - pts.unsqueeze(1), dim=3)
     idx = dist.argsort(dim=-1, stable=True)[:, :, : block.k]
     b = torch.arange(pts.shape[0]).view(-1, 1, 1)

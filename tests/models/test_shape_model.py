@@ -1,4 +1,4 @@
-"""ssr-spec §7 invariants of the deep linear shape model."""
+"""Invariants of the deep linear shape model (paper §3.2, eq. 4)."""
 
 import pytest
 import torch

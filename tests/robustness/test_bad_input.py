@@ -1,4 +1,5 @@
-"""Bad input (issue 9 §2): every case through ``gce.cli.main`` in this process exits with code 2,
+"""Bad input (docs/robustness.md): each case through ``gce.cli.main`` in this process exits with
+code 2,
 prints one paragraph naming the file or key and how to fix it, and no traceback.
 
 docs/robustness.md lists these cases (by id) beside the ones other tests already cover.

@@ -1,4 +1,5 @@
-"""Numerical failure (issue 9 §2): a non-finite loss stops training with one paragraph naming
+"""Numerical failure (docs/robustness.md): a non-finite loss stops training with one paragraph
+naming
 the step and the loss term, exit code 2 and no traceback — in the pose stage and the shape
 stages."""
 

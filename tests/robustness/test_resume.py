@@ -1,4 +1,4 @@
-"""Faults during ``gce fit`` (issue 9 §2): SIGINT / SIGTERM stop a stage with a resumable
+"""Faults during ``gce fit`` (docs/robustness.md): SIGINT / SIGTERM stop a stage with a resumable
 checkpoint and a clear message, ``--resume`` reaches exactly what an uninterrupted run gives,
 and a stage killed mid-write leaves nothing the next run reuses.
 

@@ -1,4 +1,5 @@
-"""Untrusted files (issue 9 §2): every pickle gce reads goes through the restricted unpickler,
+"""Untrusted files (docs/robustness.md): every pickle gce reads goes through the restricted
+unpickler,
 every ``torch.load`` passes ``weights_only=True`` and every ``np.load`` ``allow_pickle=False``
 — checked on the source, so a new loader cannot slip in — and a pickle carrying code is
 refused (here through ``gce.safe_pickle``; through the CLI in test_bad_input.py::

@@ -1,4 +1,4 @@
-"""Semantic prototypes (paper §3.2, eq. 9; ssr-spec §6-7): coverage, kNN, correspondence, I/O."""
+"""Semantic prototypes (paper §3.2, eq. 9): coverage, kNN, correspondence, I/O."""
 
 from __future__ import annotations
 
@@ -116,7 +116,7 @@ def test_knn_aggregation_reproduces_region_labels_and_ignores_order() -> None:
 
 
 def test_prototype_rows_near_a_part_carry_that_parts_embedding() -> None:
-    """ssr-spec §6.3 with the SynthCat oracle: row i of c_sem describes prototype point i."""
+    """Correspondence with the SynthCat oracle: row i of c_sem describes prototype point i."""
     meshes = [synth_mesh("teapot", 0), synth_mesh("teapot", 1)]
     mesh, local = meshes[0]
     prototype, labels = well_inside_parts(mesh.mesh, local, 400, margin=0.04)

@@ -1,4 +1,4 @@
-"""SynthCat: the embedded procedural dataset, written in the HouseCat6D layout (issue 4 §2).
+"""SynthCat: the embedded procedural dataset, written in the HouseCat6D layout (docs/datasets.md).
 
 Ten HouseCat6D categories built procedurally (:mod:`.shapes`), placed on a textured table and
 ray cast into sensor-like RGB-D frames (:mod:`.scenes`), written exactly as HouseCat6D lays out

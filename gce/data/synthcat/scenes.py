@@ -1,4 +1,4 @@
-"""SynthCat scenes: objects on a textured table, random cameras, sensor-like RGB-D (issue 4 §2).
+"""SynthCat scenes: objects on a textured table, random cameras, sensor-like RGB-D.
 
 A scene is static (like a HouseCat6D sequence): a few instances stand on a textured support plane
 at random positions and headings; each frame is a random camera looking at the table. Frames are
@@ -6,7 +6,8 @@ ray cast with :mod:`gce.render.raycast`, then made sensor-like: RGB pixel noise;
 z-dependent Gaussian noise (the Kinect model of Nguyen et al. 2012, σ = 1.2 mm + 1.9 mm·(z-0.4)²),
 missing depth at depth discontinuities, at grazing angles and in sparse speckles, then stored as
 uint16 millimetres. Labels are computed from the object and camera poses in HouseCat6D's
-conventions (datasets-and-eval.md §1.3): per frame, every scene object in instance-id order (ids
+conventions (docs/reference-behaviour.md#housecat6d-layout): per frame, every scene object in
+instance-id order (ids
 1..N, as ``meta.txt``), object→camera rotation, object-centre translation in metres, metric box
 extents ``gt_scales``, the model name and the 2-D box [y1, x1, y2, x2] of its visible mask
 (exclusive end, as NOCS' ``extract_bboxes``; the projected 3-D box when fully occluded).
@@ -298,7 +299,7 @@ def compute_label(
     K: np.ndarray,
     size: tuple[int, int],
 ) -> dict:
-    """The HouseCat6D ``labels/XXXXXX_label.pkl`` dict of one frame (datasets-and-eval §1.3).
+    """The HouseCat6D ``labels/XXXXXX_label.pkl`` dict of one frame.
 
     Args:
         layout: The scene.

@@ -1,10 +1,11 @@
-"""Procedural CAD models for the ten HouseCat6D categories (SynthCat, issue 4 §2).
+"""Procedural CAD models for the ten HouseCat6D categories (SynthCat).
 
 Every instance is built with trimesh from per-category shape parameters drawn from a seeded
 generator, so instances of one category differ in proportions and details but share their part
 structure (a cup is a shell and a handle, a teapot a body, spout, handle and lid, ...).
 
-Conventions follow HouseCat6D's ``obj_models_small_size_final`` (datasets-and-eval.md §1.4):
+Conventions follow HouseCat6D's ``obj_models_small_size_final``
+(docs/reference-behaviour.md#housecat6d-layout):
 
 - units are **metres**;
 - the object frame is centred on the centre of the axis-aligned box, so the box extents are
@@ -30,7 +31,7 @@ import trimesh
 
 from gce.categories import HOUSECAT6D_CATEGORIES
 
-#: HouseCat6D categories in the dataset's order; class id = index + 1 (datasets-and-eval §1.5).
+#: HouseCat6D categories in the dataset's order; class id = index + 1.
 CATEGORIES: tuple[str, ...] = HOUSECAT6D_CATEGORIES
 
 #: Categories whose models are symmetric about their y axis (AG-Pose / HouseCat6D eval).

@@ -1,4 +1,6 @@
-"""Write a SynthCat dataset in the HouseCat6D layout (datasets-and-eval.md §1, issue 4 §2).
+"""Write a SynthCat dataset in the HouseCat6D layout.
+
+See docs/reference-behaviour.md#housecat6d-layout.
 
 Layout under the output root::
 

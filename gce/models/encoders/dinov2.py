@@ -1,6 +1,7 @@
 """DINOv2 image encoders (``dinov2_vits14``, ``dinov2_vitb14``, ``dinov2_vitl14``) from local files.
 
-Paper §3.1 and agpose-spec §1.3: a frozen DINOv2 ViT gives per-patch features. AG-Pose loads it
+Paper §3.1 and docs/reference-behaviour.md#image-features: a frozen DINOv2 ViT gives per-patch
+features. AG-Pose loads it
 with ``torch.hub`` inside its constructor (a download); gce builds the same network
 (:mod:`gce.models.encoders.vit`) and reads the weights from a local file in either published
 format:

@@ -1,4 +1,6 @@
-"""PointNet++ multi-scale-grouping encoder as AG-Pose configures it (agpose-spec §1.5, §5).
+"""PointNet++ multi-scale-grouping encoder as AG-Pose configures it.
+
+See docs/reference-behaviour.md#pointnet2msg-configuration and #point-operations.
 
 Four set-abstraction (SA) levels with two radii each, four feature-propagation (FP) levels and
 a 128-d feature per input point; every shared-MLP layer is a 1×1 convolution without bias,

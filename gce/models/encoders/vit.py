@@ -6,10 +6,12 @@ The module tree and parameter names are those of ``facebookresearch/dinov2``'s
 ``norm``), so an official checkpoint loads without renaming; only the unused ``mask_token`` is
 left out. Position embeddings are interpolated bicubically to the input's patch grid exactly as
 DINOv2 does (``interpolate_offset = 0.1``: a scale factor of ``(grid + 0.1) / table``);
-``interpolate_offset = 0`` gives the size-based resize of transformers' ``Dinov2Model``.
+``interpolate_offset = 0`` gives the size-based resize of transformers' ``Dinov2Model``
+(docs/reference-behaviour.md#dinov2-position-table-resize).
 
 Besides the usual outputs, :meth:`VisionTransformer.forward_tokens` returns per-patch tokens of
-the types GCE-Pose and AG-Pose use (agpose-spec §1.3; GCE-Pose appendix, key vs value features):
+the types GCE-Pose and AG-Pose use (docs/reference-behaviour.md#token-types; GCE-Pose appendix, key
+vs value):
 
 - ``prenorm``: the last block's output before the final LayerNorm (DINOv2's ``x_prenorm``,
   AG-Pose's choice);

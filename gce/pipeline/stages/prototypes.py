@@ -53,7 +53,7 @@ class PrototypesStage(Stage):
         return self.loaded.recipe.pose
 
     def encoder_spec(self) -> Any:
-        """The image encoder node: the section's, else the pose section's (ssr-spec §6.4).
+        """The image encoder node: the section's, else the pose section's (paper §3.2).
 
         Raises:
             RecipeError: Neither section names one.

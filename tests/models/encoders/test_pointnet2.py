@@ -24,7 +24,8 @@ def _pair(config: Config, dtype: torch.dtype = torch.float32):
 
 def test_default_is_agpose_sized() -> None:
     model = PointNet2MSG(Config())
-    # agpose-spec §6: SA 1,888 / 10,944 / 42,368 / 166,656; FP1-FP4 49,664 / 148,480 / 230,400
+    # AG-Pose's PointNet2MSG: SA 1,888 / 10,944 / 42,368 / 166,656; FP1-FP4 49,664 / 148,480 /
+    # 230,400
     # / 657,408; total 1,307,808.
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     assert [count(m) for m in model.SA_modules] == [1888, 10944, 42368, 166656]
