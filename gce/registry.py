@@ -178,7 +178,7 @@ class Registry:
             "`gce plugins` lists every registered name with the distribution that provides it."
         )
 
-    def get(self, group: str, name: str) -> type:
+    def get(self, group: str, name: str) -> type[Any]:
         """Import and return the class registered as ``name`` in ``group``.
 
         Raises:

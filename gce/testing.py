@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from gce.config.schema import validate_dataclass
 from gce.models.interfaces import Component, Fusion, ImageEncoder, PointEncoder, Prior, PriorOutput
 
-_GROUP_OF: dict[type[Component], str] = {
+_GROUP_OF: dict[type, str] = {  # abstract interfaces, used with issubclass
     ImageEncoder: "gce.encoders",
     PointEncoder: "gce.encoders",
     Fusion: "gce.fusions",
@@ -79,7 +79,7 @@ def _check_shapes(component: Component, inputs: tuple[Any, ...], output: Any) ->
         images = inputs[0]
         batch, _, height, width = images.shape
         patch = component.patch_size
-        expected = (batch, component.out_dim, height // patch, width // patch)
+        expected: tuple[Any, ...] = (batch, component.out_dim, height // patch, width // patch)
         _expect(
             isinstance(output, Tensor) and tuple(output.shape) == expected,
             f"{name}: image encoder output must be {expected}, got "
@@ -128,10 +128,12 @@ def _check_shapes(component: Component, inputs: tuple[Any, ...], output: Any) ->
 
 def _forwards(component: Component) -> list[Callable[[tuple[Any, ...]], Any]]:
     if isinstance(component, ImageEncoder):
-        return [
-            (lambda inputs, t=token: component(*inputs, token_type=t))
-            for token in component.token_types
-        ]
+        encoder = component
+
+        def forward_as(token: str) -> Callable[[tuple[Any, ...]], Any]:
+            return lambda inputs: encoder(*inputs, token_type=token)
+
+        return [forward_as(token) for token in encoder.token_types]
     return [lambda inputs: component(*inputs)]
 
 

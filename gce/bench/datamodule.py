@@ -137,9 +137,10 @@ def measure_datamodule(
 def top_functions(profiler: cProfile.Profile, limit: int = 15) -> list[dict[str, Any]]:
     """The ``limit`` functions with the most own time of a cProfile run."""
     stats = pstats.Stats(profiler, stream=io.StringIO())
-    total = sum(entry[2] for entry in stats.stats.values()) or 1.0
+    table = stats.stats  # type: ignore[attr-defined]  # real attribute, absent from typeshed
+    total = sum(entry[2] for entry in table.values()) or 1.0
     rows = []
-    for (path, line, name), (_, calls, own, cumulative, _) in stats.stats.items():
+    for (path, line, name), (_, calls, own, cumulative, _) in table.items():
         rows.append(
             {
                 "function": f"{Path(path).name}:{line}({name})",

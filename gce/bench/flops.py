@@ -85,7 +85,11 @@ def count_flops(
         if inference:
             stack.enter_context(torch.no_grad())
         counter = stack.enter_context(
-            FlopCounterMode(display=False, depth=None, custom_mapping=CPU_ATTENTION)
+            FlopCounterMode(
+                display=False,
+                depth=None,  # type: ignore[arg-type]  # None: every module level
+                custom_mapping=CPU_ATTENTION,
+            )
         )
         fn()
     counts = counter.get_flop_counts()

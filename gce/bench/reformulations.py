@@ -13,6 +13,7 @@ benchmarked network's own projection and inputs.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -73,7 +74,7 @@ def projection_flops(network: Any, batch: dict[str, Any]) -> dict[str, Any]:
     for order in ("sample_first", "project_first"):
         module = PointImageFeatures(proj.in_features, proj.out_features, order=order)
         module.proj = proj
-        out[order] = count_flops(lambda m=module: m(tokens, choose, size), module)["total"]
+        out[order] = count_flops(functools.partial(module, tokens, choose, size), module)["total"]
         out[order] = out[order] / objects / 1e9
     default = network.feature_mlp.order
     with torch.no_grad():

@@ -89,7 +89,7 @@ def run_task(task: str, params: dict[str, Any], options: BenchOptions) -> dict[s
         torch.set_num_threads(options.threads)
     limit = float(params.get("limit_gflops", 1.0))
     needs_model = task in ("model", "inference", "train_step", "stage2", "profile")
-    model = _model(options) if needs_model else None
+    model: Any = _model(options) if needs_model else None
     setup_rss = machine.peak_rss_mb()
     start = time.perf_counter()
     if task == "model":
@@ -194,7 +194,7 @@ def run_isolated(task: str, params: dict[str, Any], options: BenchOptions) -> di
 def plan(options: BenchOptions, limit: float, root: str | None) -> list[tuple[str, str, dict]]:
     """The ``(section, task, params)`` list of a run, in order."""
     tasks: list[tuple[str, str, dict]] = [("model", "model", {})]
-    base = {"limit_gflops": limit}
+    base: dict[str, Any] = {"limit_gflops": limit}
     if "inference" in options.measures:
         for with_encoder in (True, False):
             for batch in INFERENCE_BATCHES:

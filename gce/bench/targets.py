@@ -64,7 +64,7 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     clock = report.get("options", {}).get("clock", "wall")
     loaders = [r for r in report.get("datamodule") or [] if "error" not in r]
     loaders = [r for r in loaders if r.get("clock", "wall") == clock]  # one clock on both sides
-    best = max(loaders, key=lambda r: r["samples_per_s"]) if loaders else None
+    best: Any = max(loaders, key=lambda r: r["samples_per_s"]) if loaders else None
     factor = best["samples_per_s"] / step["samples_per_s"] if best and step else None
     rows.append(
         _target(
@@ -75,7 +75,7 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
             (
                 f"loader {best['samples_per_s']:.1f}/s ({best['workers']} workers) vs step "
                 f"{step['samples_per_s']:.2f}/s, {clock} clock{scope}"
-                if factor is not None
+                if factor is not None and step is not None
                 else "not measured"
             ),
         )
@@ -92,7 +92,7 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         )
     )
 
-    evaluate = report.get("evaluate")
+    evaluate: Any = report.get("evaluate")
     ok = evaluate is not None and "error" not in evaluate
     seconds = evaluate["seconds"] if ok else None
     full = ok and evaluate["images"] == 2750

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import cast
 
 from gce.errors import UserError
 
@@ -35,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Import, write ``--out``, print what was consumed; 0 on success."""
-    from gce.delivery.agpose_import import import_agpose, save_import
+    from gce.delivery.agpose_import import ImportReport, import_agpose, save_import
 
     out: Path = args.out
     if out.exists() and not args.force:
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and out.is_dir():
         raise UserError(f"--out {out} is a directory; name a file such as {out / 'model.pt'}")
     network, section = import_agpose(args.checkpoint, args.dataset)
-    report = network.import_report
+    report = cast(ImportReport, network.import_report)
     save_import(network, section, args.dataset, str(args.checkpoint), out)
     dropped = f", dropped {', '.join(report.keys_dropped)}" if report.keys_dropped else ""
     counters = (

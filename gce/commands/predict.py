@@ -127,7 +127,7 @@ def read_depth(path: Path) -> np.ndarray:
 def read_binary_mask(path: Path) -> np.ndarray:
     """Non-zero pixels of a mask image."""
     image = _read(path, cv2.IMREAD_UNCHANGED)
-    return (image.reshape(*image.shape[:2], -1) > 0).any(axis=-1)
+    return np.asarray((image.reshape(*image.shape[:2], -1) > 0).any(axis=-1))
 
 
 def read_instances(path: Path) -> np.ndarray:
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")
     if args.instances and args.category:
         raise UserError("--category goes with --mask; with --instances use --labels.")
-    labels = parse_labels(args.labels) if args.instances else None
+    labels = parse_labels(args.labels) if args.instances else {}
     K = read_intrinsics(args.intrinsics)
     frames = _frames(args)
     model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
@@ -216,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
                 "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
                 "--depth-scale, or a float .npy in metres)."
             )
+        masks: list[np.ndarray] | np.ndarray
+        categories: list[str] | dict[int, str]
         if args.mask:
             mask = read_binary_mask(mask_path)
             _check_size(shape, rgb_path, mask_path, mask)

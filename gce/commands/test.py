@@ -10,12 +10,14 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 from pathlib import Path
+from typing import cast
 
 from rich.console import Console
 
 from gce.config.recipe import load_recipe
 from gce.errors import UserError
 from gce.pipeline.runner import Pipeline
+from gce.pipeline.stages.pose import PoseStage
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +32,7 @@ def _load(args: argparse.Namespace):
 
     loaded = load_recipe(args.recipe, args.overrides)
     pipeline = Pipeline(loaded)
-    stage = pipeline.stage("pose")
+    stage = cast(PoseStage, pipeline.stage("pose"))
     artifact = pipeline.artifact("pose")
     if artifact is None:
         raise UserError(

@@ -52,7 +52,7 @@ class NetworkConfig:
     points_per_keypoint: int = 10
     pose_hidden: int = 512
     pose_bottleneck: int = 256
-    image_projection_order: str = "project_first"
+    image_projection_order: Literal["project_first", "sample_first"] = "project_first"
 
     def __post_init__(self) -> None:
         if not 0 < self.image_feature_dim < self.feature_dim:

@@ -25,7 +25,7 @@ import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import yaml
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -135,7 +135,8 @@ def _read_yaml(path: Path, included_from: Path | None) -> DictConfig:
 def _record_origins(node: Any, prefix: str, source: str, origins: dict[str, str]) -> None:
     if isinstance(node, DictConfig):
         for key in node:
-            path = f"{prefix}.{key}" if prefix else str(key)
+            name = str(key)
+            path = f"{prefix}.{name}" if prefix else name
             origins[path] = source
             _record_origins(node._get_node(key), path, source, origins)
     elif isinstance(node, ListConfig):
@@ -170,10 +171,10 @@ def compose(path: str | Path, _stack: tuple[Path, ...] = ()) -> tuple[DictConfig
     origins: dict[str, str] = {}
     for base in bases:
         base_config, base_origins = compose(path.parent / base, (*_stack, path))
-        merged = OmegaConf.merge(merged, base_config)
+        merged = cast(DictConfig, OmegaConf.merge(merged, base_config))
         origins.update(base_origins)
     _record_origins(config, "", _display(path), origins)
-    merged = OmegaConf.merge(merged, config)
+    merged = cast(DictConfig, OmegaConf.merge(merged, config))
     return merged, origins
 
 
@@ -220,7 +221,7 @@ def apply_overrides(
         except OmegaConfBaseException as error:
             raise RecipeError(f"cannot parse the override '{item}': {error}") from error
         _record_origins(dotlist, "", COMMAND_LINE, origins)
-        config = OmegaConf.merge(config, dotlist)
+        config = cast(DictConfig, OmegaConf.merge(config, dotlist))
     return config
 
 
@@ -238,7 +239,7 @@ def resolve(config: DictConfig, source: str) -> dict[str, Any]:
         where = f" at '{key}'" if key else ""
         raise RecipeError(f"{source}: cannot resolve an interpolation{where}: {detail}") from error
     assert isinstance(data, dict)
-    return data
+    return cast(dict[str, Any], data)
 
 
 def validate(

@@ -19,10 +19,10 @@ from gce.config.network import NetworkConfig, PoseLossConfig
 from gce.config.schema import component_field
 from gce.config.stage_configs import PrototypesConfig, ShapeStage1Config, ShapeStage2Config
 
-STAGE_NAMES = ("shape_stage1", "prototypes", "shape_stage2", "pose")
-"""The pipeline's stages, in the order they must run."""
-
 StageName = Literal["shape_stage1", "prototypes", "shape_stage2", "pose"]
+
+STAGE_NAMES: tuple[StageName, ...] = ("shape_stage1", "prototypes", "shape_stage2", "pose")
+"""The pipeline's stages, in the order they must run."""
 
 
 @dataclasses.dataclass

@@ -151,7 +151,10 @@ class BatchAugmenter:
         self.config = config
         self.seed = seed
         jitter = config.color_jitter
-        self._jitter = K.ColorJitter(*jitter, p=1.0) if any(jitter) else None
+        self._jitter: K.ColorJitter | None = None
+        if any(jitter):
+            brightness, contrast, saturation, hue = jitter
+            self._jitter = K.ColorJitter(brightness, contrast, saturation, hue, p=1.0)
         self._sharpen = K.RandomSharpness(sharpness=(0.0, 1.0), p=config.sharpen_p)
         self._motion = K.RandomMotionBlur(
             kernel_size=(3, 15), angle=180.0, direction=(-1.0, 1.0), p=config.motion_blur_p

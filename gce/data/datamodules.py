@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Any, ClassVar, Literal
+from collections.abc import Sized
+from typing import Any, ClassVar, Literal, cast
 
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset
@@ -154,13 +155,13 @@ def make_reader(config: DataConfig) -> DatasetReader:
 class _BaseDataModule(pl.LightningDataModule):
     """Shared loader construction, skip counting and augmentation dispatch."""
 
-    Config: ClassVar[type] = DataConfig
+    Config: ClassVar[type[DataConfig]] = DataConfig
 
     def __init__(self, config: Any) -> None:
         super().__init__()
         if not isinstance(config, self.Config):
             raise TypeError(f"{type(self).__name__} expects a {self.Config.__name__} config")
-        self.config = config
+        self.config: DataConfig = config
         self.reader = make_reader(config)
         self.skipped: list[str] = []
         self._augmenters = {
@@ -175,7 +176,7 @@ class _BaseDataModule(pl.LightningDataModule):
         return DataLoader(
             dataset,
             batch_size=cfg.batch_size if train else cfg.eval_batch_size,
-            sampler=EpochSampler(len(dataset), shuffle=shuffle, seed=cfg.seed),
+            sampler=EpochSampler(len(cast(Sized, dataset)), shuffle=shuffle, seed=cfg.seed),
             num_workers=cfg.num_workers,
             collate_fn=collate,
             drop_last=train,
@@ -218,7 +219,7 @@ class _BaseDataModule(pl.LightningDataModule):
 class PoseDataModule(_BaseDataModule):
     """Pose-stage RGB-D samples as AG-Pose builds them, with on-device augmentation."""
 
-    Config: ClassVar[type] = DataConfig
+    Config: ClassVar[type[DataConfig]] = DataConfig
 
     def __init__(self, config: DataConfig) -> None:
         super().__init__(config)
@@ -357,7 +358,8 @@ class ShapeConfig(DataConfig):
 class ShapeDataModule(_BaseDataModule):
     """Shape stages: complete training clouds (stage 1) or partial observed clouds (stage 2)."""
 
-    Config: ClassVar[type] = ShapeConfig
+    Config: ClassVar[type[DataConfig]] = ShapeConfig
+    config: ShapeConfig
 
     def __init__(self, config: ShapeConfig) -> None:
         super().__init__(config)
@@ -403,8 +405,8 @@ class ShapeDataModule(_BaseDataModule):
             cfg = self.config
             return DataLoader(
                 self.dataset,
-                batch_size=min(cfg.shape_batch_size, len(self.dataset)),
-                sampler=EpochSampler(len(self.dataset), shuffle=True, seed=cfg.seed),
+                batch_size=min(cfg.shape_batch_size, len(cast(Sized, self.dataset))),
+                sampler=EpochSampler(len(cast(Sized, self.dataset)), shuffle=True, seed=cfg.seed),
                 num_workers=cfg.num_workers,
                 collate_fn=collate,
                 persistent_workers=cfg.num_workers > 0,
@@ -497,7 +499,7 @@ class SynthCatDataModule(PoseDataModule):
             test_scenes=options.test_scenes,
             size=(options.width, options.height),
             categories=options.categories,
-            objects_per_scene=tuple(options.objects_per_scene),
+            objects_per_scene=cast(tuple[int, int], tuple(options.objects_per_scene)),
             seed=options.seed,
             workers=options.workers,
             progress=True,

@@ -46,7 +46,7 @@ def fill_in_multiscale(depth_m: np.ndarray, max_depth: float = 3.0) -> np.ndarra
     Returns:
         The filled ``(H, W)`` float32 depth in metres.
     """
-    depths_in = np.float32(depth_m)
+    depths_in = np.asarray(depth_m, dtype=np.float32)
     near = (depths_in > 0.01) & (depths_in <= 1.0)
     med = (depths_in > 1.0) & (depths_in <= 2.0)
     far = depths_in > 2.0

@@ -34,7 +34,7 @@ from gce import safe_pickle
 from gce.categories import HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC, symmetric_ids
 from gce.data.models import dense_surface_samples, load_mesh
 from gce.data.reader import DatasetReader
-from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
+from gce.data.records import CheckReport, FrameRecord, InstanceLabel, as_bbox, layout_error
 from gce.errors import DataError, UserError
 from gce.geometry.camera import Intrinsics
 
@@ -210,7 +210,7 @@ class HouseCat6D(DatasetReader):
             instance_id = int(labels["instance_ids"][i])
             if model_list is not None:
                 model_id = str(model_list[i])
-            elif instance_id in meta:
+            elif meta is not None and instance_id in meta:
                 model_id = meta[instance_id][1]
             else:
                 raise DataError(
@@ -229,7 +229,7 @@ class HouseCat6D(DatasetReader):
                 InstanceLabel(
                     mask_value=instance_id,
                     category=class_id - 1,
-                    bbox=tuple(int(x) for x in _entry(labels, "bboxes", i, (4,), path)),
+                    bbox=as_bbox(_entry(labels, "bboxes", i, (4,), path)),
                     rotation=_entry(labels, "rotations", i, (3, 3), path),
                     translation=_entry(labels, "translations", i, (3,), path),
                     size=_entry(labels, "gt_scales", i, (3,), path),

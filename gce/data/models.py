@@ -9,6 +9,7 @@ small local loop otherwise (the same greedy algorithm, start index 0).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,7 @@ def farthest_point_sample(points: np.ndarray, npoint: int) -> np.ndarray:
     :func:`gce.geometry.pointops.farthest_point_sample` when available.
     """
     xyz = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)).unsqueeze(0)
+    fps: Callable[[torch.Tensor, int], torch.Tensor]
     try:
         from gce.geometry.pointops import farthest_point_sample as fps
     except ImportError:

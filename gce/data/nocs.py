@@ -57,7 +57,7 @@ from gce import safe_pickle
 from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
 from gce.data.models import load_mesh
 from gce.data.reader import DatasetReader
-from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
+from gce.data.records import CheckReport, FrameRecord, InstanceLabel, as_bbox, layout_error
 from gce.errors import DataError, UserError
 from gce.geometry.camera import Intrinsics
 
@@ -282,7 +282,7 @@ class NOCS(DatasetReader):
             inst = InstanceLabel(
                 mask_value=int(labels["instance_ids"][i]),
                 category=int(labels["class_ids"][i]) - 1,
-                bbox=tuple(int(x) for x in np.asarray(labels["bboxes"][i]).reshape(4)),
+                bbox=as_bbox(np.asarray(labels["bboxes"][i]).reshape(4)),
                 rotation=np.asarray(labels["rotations"][i], dtype=np.float32).reshape(3, 3),
                 translation=np.asarray(labels["translations"][i], dtype=np.float32).reshape(3),
                 size=(scale * np.asarray(labels[size_key][i], dtype=np.float32)).reshape(3),
@@ -308,7 +308,7 @@ class NOCS(DatasetReader):
             InstanceLabel(
                 mask_value=j,
                 category=int(data["pred_class_ids"][j]) - 1,
-                bbox=tuple(int(x) for x in np.asarray(data["pred_bboxes"][j]).reshape(4)),
+                bbox=as_bbox(np.asarray(data["pred_bboxes"][j]).reshape(4)),
                 rotation=nan33,
                 translation=nan3,
                 size=nan3,
@@ -327,7 +327,7 @@ class NOCS(DatasetReader):
                 InstanceLabel(
                     mask_value=-1,
                     category=int(data["gt_class_ids"][g]) - 1,
-                    bbox=tuple(int(x) for x in np.asarray(bbox).reshape(4)),
+                    bbox=as_bbox(np.asarray(bbox).reshape(4)),
                     rotation=(srt[:3, :3] / s).astype(np.float32),
                     translation=srt[:3, 3].astype(np.float32),
                     size=(extents * s).astype(np.float32),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -22,6 +22,7 @@ from gce.geometry.camera import Intrinsics
 __all__ = [
     "FrameRecord",
     "InstanceLabel",
+    "as_bbox",
     "check_intrinsics_fit",
     "layout_error",
     "read_depth_mm",
@@ -29,6 +30,12 @@ __all__ = [
     "read_mask",
     "read_rgb",
 ]
+
+
+def as_bbox(values: Any) -> tuple[int, int, int, int]:
+    """The four ints ``(y1, x1, y2, x2)`` of a length-4 box."""
+    y1, x1, y2, x2 = (int(v) for v in values)
+    return y1, x1, y2, x2
 
 
 @dataclasses.dataclass

@@ -65,13 +65,14 @@ import os
 import pickle
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
 
 from gce.errors import UserError
 from gce.models.agpose_keys import AGPOSE_CORE_PREFIXES
+from gce.models.interfaces import ImageEncoder
 
 __all__ = [
     "AGPOSE_DATASETS",
@@ -434,7 +435,7 @@ def import_agpose(checkpoint_path: str | Path, dataset: str) -> tuple[nn.Module,
     converted, counters = convert_state_dict(state, network.state_dict(), dataset, str(path))
     network.load_state_dict(converted, strict=True)
     _mark_pretrained(network)
-    network.import_report = ImportReport(
+    network.import_report = ImportReport(  # type: ignore[assignment]  # attached for callers
         source=str(path),
         dataset=dataset,
         keys_consumed=len(state),
@@ -529,7 +530,7 @@ def _mark_pretrained(network: nn.Module) -> None:
     ``weights_path`` stays ``None``: there is no DINOv2 file behind these weights (they live in
     the state dict), so ``gce export`` embeds them instead of pointing at a file.
     """
-    network.image_encoder.pretrained = True
+    cast(ImageEncoder, network.image_encoder).pretrained = True
 
 
 @contextlib.contextmanager

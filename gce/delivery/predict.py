@@ -432,7 +432,9 @@ def load_model(
         )
     from gce.data.sample import SampleConfig
 
-    sample = {k: tuple(v) if isinstance(v, list) else v for k, v in content["sample"].items()}
+    sample: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in content["sample"].items()
+    }
     sample_config = dataclasses.replace(
         SampleConfig(**sample), model_points=0, point_jitter=False, extra_channels=()
     )

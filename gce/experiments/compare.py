@@ -123,15 +123,15 @@ def read_run(
         stage = record["stage"]
         keys = tuple(seed_keys) if seed_keys else ("seed", f"{stage}.seed")
         given = record.get("overrides", []) if overrides is None else overrides
-        overrides = _overrides(given)
-        seed = next((overrides[k] for k in reversed(keys) if k in overrides), None)
+        parsed = _overrides(given)
+        seed = next((parsed[k] for k in reversed(keys) if k in parsed), None)
         if seed is None:
             seed = (record.get("config") or {}).get("seed")
         return RunMetrics(
             path=path,
             hash=str(record["hash"]),
             recipe=str(record.get("recipe", "")),
-            overrides=overrides,
+            overrides=parsed,
             seed=None if seed is None else int(seed),
             seed_keys=keys,
             protocol=str(table["protocol"]),

@@ -196,7 +196,8 @@ def expand_grid(
     points = []
     for combination in itertools.product(*(axes[k] for k in keys)):
         grid = [f"{k}={v}" for k, v in zip(keys, combination, strict=True)]
-        for seed in seeds or [None]:
+        seed_options: list[int | None] = list(seeds) if seeds else [None]
+        for seed in seed_options:
             extra = [] if seed is None else [f"{k}={seed}" for k in seed_keys]
             label = grid if seed is None else [*grid, f"seed={seed}"]
             points.append(GridPoint(point_name(label), (*grid, *extra), seed))
@@ -438,7 +439,7 @@ class Sweep:
             created = stored.get("created", created)
         points = []
         for point in self.points:
-            entry = {
+            entry: dict[str, Any] = {
                 "name": point.name,
                 "overrides": list(point.overrides),
                 "seed": point.seed,
@@ -504,7 +505,7 @@ class Sweep:
         """
         try:
             pipeline = self._pipeline(point)
-            found = {}
+            found: dict[str, dict[str, str]] = {}
             for stage in self.loaded[point.name].recipe.stages:
                 artifact = pipeline.artifact(stage)
                 if artifact is not None:
@@ -569,11 +570,11 @@ class Sweep:
                         del running[point]
                         self._finish(point, code, time.monotonic() - start)
                 while pending and len(running) < jobs:
-                    point = self._next(pending, running)
-                    if point is None:
+                    chosen = self._next(pending, running)
+                    if chosen is None:
                         break
-                    pending.remove(point)
-                    running[point] = self._launch(point, launcher, env)
+                    pending.remove(chosen)
+                    running[chosen] = self._launch(chosen, launcher, env)
                 if running:
                     time.sleep(poll_s)
         except KeyboardInterrupt:

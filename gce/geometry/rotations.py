@@ -16,6 +16,7 @@ which also accepts a single numpy matrix (the sample builder runs in numpy).
 from __future__ import annotations
 
 import math
+from typing import overload
 
 import numpy as np
 import torch
@@ -131,6 +132,10 @@ def random_rotations(
     return matrix.to(dtype)
 
 
+@overload
+def canonicalize_symmetric_y(rotation: np.ndarray) -> np.ndarray: ...
+@overload
+def canonicalize_symmetric_y(rotation: Tensor) -> Tensor: ...
 def canonicalize_symmetric_y(rotation: np.ndarray | Tensor) -> np.ndarray | Tensor:
     """The member of ``{R·R_y(θ)}`` with maximum trace, as AG-Pose labels symmetric classes.
 
@@ -153,12 +158,12 @@ def canonicalize_symmetric_y(rotation: np.ndarray | Tensor) -> np.ndarray | Tens
         c, s = theta_x / norm, theta_y / norm
         s_map = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]], dtype=np.float64)
         return (rotation.astype(np.float64) @ s_map).astype(rotation.dtype)
-    theta_x = rotation[..., 0, 0] + rotation[..., 2, 2]
-    theta_y = rotation[..., 0, 2] - rotation[..., 2, 0]
-    norm = torch.sqrt(theta_x**2 + theta_y**2)
-    degenerate = norm < 1e-12
-    c = torch.where(degenerate, torch.ones_like(norm), theta_x / norm.clamp_min(1e-12))
-    s = torch.where(degenerate, torch.zeros_like(norm), theta_y / norm.clamp_min(1e-12))
-    one, zero = torch.ones_like(c), torch.zeros_like(c)
-    s_map = torch.stack([c, zero, -s, zero, one, zero, s, zero, c], dim=-1)
-    return rotation @ s_map.reshape(*c.shape, 3, 3)
+    tx = rotation[..., 0, 0] + rotation[..., 2, 2]
+    ty = rotation[..., 0, 2] - rotation[..., 2, 0]
+    length = torch.sqrt(tx**2 + ty**2)
+    degenerate = length < 1e-12
+    tc = torch.where(degenerate, torch.ones_like(length), tx / length.clamp_min(1e-12))
+    ts = torch.where(degenerate, torch.zeros_like(length), ty / length.clamp_min(1e-12))
+    one, zero = torch.ones_like(tc), torch.zeros_like(tc)
+    turn = torch.stack([tc, zero, -ts, zero, one, zero, ts, zero, tc], dim=-1)
+    return rotation @ turn.reshape(*tc.shape, 3, 3)

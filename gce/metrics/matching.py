@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 from collections import defaultdict
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
@@ -207,7 +207,9 @@ def build_blocks(
         gt_scales = np.concatenate([results[i].gt_scales for i in images])
         errors = _pose_errors(pred_RTs, gt_RTs, pp, gg, sym)
         ious = {
-            v: _pair_ious(pred_RTs, pred_scales, gt_RTs, gt_scales, pp, gg, sym, v)
+            v: _pair_ious(
+                pred_RTs, pred_scales, gt_RTs, gt_scales, pp, gg, sym, cast(boxes.IoUVariant, v)
+            )
             for v in variants
         }
         start = 0

@@ -97,7 +97,7 @@ class PoseMAP(Metric):
             self.add_state(name, default=[], dist_reduce_fx="cat")
         self.set_dtype(torch.float64)
 
-    def update(  # type: ignore[override]
+    def update(
         self,
         keys: str | Sequence[str],
         results: Mapping[str, Any] | Sequence[Mapping[str, Any]],
@@ -131,8 +131,8 @@ class PoseMAP(Metric):
                 values = np.asarray(getattr(image, name)).astype(np.int64).ravel()
                 self._append(name, torch.from_numpy(values))
             for name in _FLOAT_FIELDS:
-                values = np.asarray(getattr(image, name), dtype=np.float64).ravel()
-                self._append(name, torch.from_numpy(values))
+                floats = np.asarray(getattr(image, name), dtype=np.float64).ravel()
+                self._append(name, torch.from_numpy(floats))
 
     def _append(self, name: str, value: torch.Tensor) -> None:
         getattr(self, name).append(value.to(device=self.device, dtype=torch.float64))

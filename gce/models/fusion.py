@@ -117,11 +117,11 @@ class GCEFusion(Fusion):
         if config.geometry_on:
             from gce.registry import get_registry
 
-            self.geometry = get_registry().build(
+            geometry = self.geometry = get_registry().build(
                 "gce.encoders", config.geometry_encoder, path="fusion.geometry_encoder"
             )
             geometry_width = config.geometry_dim if config.semantics else width
-            encoder_width = int(self.geometry.out_dim)
+            encoder_width = int(geometry.out_dim)
             if encoder_width != geometry_width:
                 self.geometry_adapter = nn.Linear(encoder_width, geometry_width)
         if config.semantics:

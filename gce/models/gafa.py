@@ -35,6 +35,7 @@ index, no gradient), as AG-Pose's ``argsort`` of the distance matrix.
 from __future__ import annotations
 
 import dataclasses
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -95,7 +96,7 @@ class GAFABlock(nn.Module):
         _, idx = knn(kpt_xyz, points, self.k)
         knn_xyz = group_points(points, idx)  # (B, M, k, 3)
         pos_hidden = self.fc_delta[:4](kpt_xyz.unsqueeze(2) - knn_xyz)  # (B, M, k, d)
-        first, pos_last = self.fc_delta_1[0], self.fc_delta[4]
+        first, pos_last = cast(nn.Linear, self.fc_delta_1[0]), cast(nn.Linear, self.fc_delta[4])
         d = point_features.shape[-1]
         w_feat, w_pos = first.weight[:, :d], first.weight[:, d:]
         # Two affine maps in a row, composed once: W_pos (W4 h + b4) = (W_pos W4) h + W_pos b4.
@@ -107,7 +108,8 @@ class GAFABlock(nn.Module):
 
     def _pair_encoding(self, kpt_xyz: Tensor) -> Tensor:
         """``mean_j fc_delta_l(kpt_i - kpt_j)``: (B, M, d), evaluated exactly but cheaply."""
-        lin0, lin2, lin4 = self.fc_delta_l[0], self.fc_delta_l[2], self.fc_delta_l[4]
+        lin0 = cast(nn.Linear, self.fc_delta_l[0])
+        lin2, lin4 = self.fc_delta_l[2], self.fc_delta_l[4]
         proj = F.linear(kpt_xyz, lin0.weight)  # (B, M, 64)
         pre = (proj + lin0.bias).unsqueeze(2) - proj.unsqueeze(1)  # (B, M, M, 64)
         hidden = F.relu(lin2(F.relu(pre))).mean(dim=2)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -122,6 +123,7 @@ class NOCSPredictor(nn.Module):
             nn.ReLU(),
             nn.Conv1d(c.hidden, c.num_categories * 3 * c.bins, 1),
         )
+        self.bins_center: Tensor
         self.register_buffer("bins_center", bin_centres(c.bins), persistent=False)
 
     def bin_logits(self, kpt_features: Tensor, category: Tensor) -> Tensor:
@@ -147,10 +149,10 @@ class NOCSPredictor(nn.Module):
         x = self.nocs_mlp(kpt_features.transpose(1, 2)).transpose(1, 2)
         x = self.self_attn_layer(x)
         x = self.atten_mlp[:4](x.transpose(1, 2))  # (B, hidden, M)
-        last = self.atten_mlp[4]
+        last = cast(nn.Conv1d, self.atten_mlp[4])
         rows = 3 * c.bins
         weight = last.weight.view(c.num_categories, rows, -1)[category]  # (B, 3*bins, hidden)
-        bias = last.bias.view(c.num_categories, rows)[category]
+        bias = cast(Tensor, last.bias).view(c.num_categories, rows)[category]
         logits = torch.baddbmm(bias.unsqueeze(2), weight, x)  # (B, 3*bins, M)
         return logits.view(x.shape[0], 3, c.bins, -1).permute(0, 3, 1, 2)
 

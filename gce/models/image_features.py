@@ -91,7 +91,8 @@ def sample_upsampled(feature_map: Tensor, choose: Tensor, image_size: tuple[int,
         ``(B, N, C)`` features.
     """
     tokens = feature_map.flatten(2).transpose(1, 2).contiguous()
-    return _sample_tokens(tokens, tuple(feature_map.shape[-2:]), choose, image_size)
+    grid = (feature_map.shape[-2], feature_map.shape[-1])
+    return _sample_tokens(tokens, grid, choose, image_size)
 
 
 def _sample_tokens(

@@ -56,7 +56,7 @@ class Component(nn.Module, ABC):
                 f"{type(self).__name__} expects a {self.Config.__name__} config, got "
                 f"{type(config).__name__}"
             )
-        self.config = config
+        self.config: Any = config  # an instance of the subclass's own Config
 
     @abstractmethod
     def example_inputs(self, batch_size: int = 2) -> tuple[Any, ...]:
@@ -190,7 +190,7 @@ class Prior(Component):
         return (torch.randn(batch_size, 256, 3) * 0.1, torch.zeros(batch_size, dtype=torch.long))
 
 
-GROUP_INTERFACES: dict[str, type[Component]] = {
+GROUP_INTERFACES: dict[str, type] = {  # abstract interfaces, used with issubclass
     "gce.fusions": Fusion,
     "gce.priors": Prior,
 }

@@ -43,7 +43,7 @@ was not available when this was written.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -339,11 +339,13 @@ class PoseLoss(nn.Module):
         nocs = smooth_l1(prediction.keypoint_nocs, nocs_target, self.config.nocs_beta)
         paper = self.config.variant == "paper"
         pose_parts = pose_distance(prediction, target, rotation, column_wise=not paper)
-        terms = {"pose": sum(pose_parts.values()), "nocs": nocs}
+        terms = {"pose": cast(Tensor, sum(pose_parts.values())), "nocs": nocs}
         terms.update({f"pose_{name}": value for name, value in pose_parts.items()})
         variant_terms = self._paper_terms if paper else self._agpose_terms
         terms.update(variant_terms(prediction, target, mask))
-        terms["total"] = sum(self.weights[name] * terms[name] for name in self.weights)
+        terms["total"] = cast(
+            Tensor, sum(self.weights[name] * terms[name] for name in self.weights)
+        )
         return terms
 
     def _paper_terms(

@@ -73,7 +73,9 @@ class SyntheticShapeBank(nn.Module):
         directions = torch.randn(num_categories, num_points, 3, generator=generator)
         directions = directions / directions.norm(dim=-1, keepdim=True)
         radii = 0.05 + 0.1 * torch.rand(num_categories, 1, 3, generator=generator)
+        self.prototypes: Tensor
         self.register_buffer("prototypes", directions * radii)
+        self.semantics: Tensor
         self.register_buffer(
             "semantics", torch.randn(num_categories, num_points, semantic_dim, generator=generator)
         )
@@ -111,6 +113,7 @@ class ShapePrior(Prior):
     """Base of the built-in priors: reads points and semantics from a bound shape bank."""
 
     Config = PriorConfig
+    _bank: ShapeBank | None
 
     def __init__(self, config: PriorConfig) -> None:
         super().__init__(config)

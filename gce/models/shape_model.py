@@ -171,6 +171,8 @@ class DeepLinearShapeModel(nn.Module):
             self.fields = ParametricFields(
                 num_categories, num_basis, parametric_hidden, parametric_init_std
             )
+        self.scale_active: Tensor
+        self.active_basis: Tensor
         self.register_buffer("scale_active", torch.zeros(num_categories, dtype=torch.bool))
         self.register_buffer("active_basis", torch.zeros(num_categories, dtype=torch.int64))
         self.features: Tensor | None

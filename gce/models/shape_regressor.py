@@ -25,11 +25,15 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, cast
 
 import torch
 from torch import Tensor, nn
 
 from gce.models.shape_model import SCALE_PARAMETRISATIONS, scale_from_raw
+
+if TYPE_CHECKING:
+    from gce.models.interfaces import PointEncoder
 
 __all__ = ["CategoryLinear", "ShapeRegressor"]
 
@@ -116,7 +120,7 @@ class ShapeRegressor(nn.Module):
         self.scale_parametrisation, self.shared_encoder = scale_parametrisation, shared_encoder
         count = 1 if shared_encoder else num_categories
         self.encoders = nn.ModuleList(encoder_factory() for _ in range(count))
-        width = int(self.encoders[0].out_dim)
+        width = self.feature_width = int(cast("PointEncoder", self.encoders[0]).out_dim)
         self.code_head = _CategoryMLP(num_categories, [width, *head_hidden, num_basis])
         self.scale_head = _CategoryMLP(num_categories, [width, *head_hidden, 3])
 
@@ -124,7 +128,7 @@ class ShapeRegressor(nn.Module):
         """Max-pooled global feature ``(B, C)`` of each cloud, by its category's encoder."""
         if self.shared_encoder:
             return self.encoders[0](points, None).amax(dim=1)
-        width = int(self.encoders[0].out_dim)
+        width = self.feature_width
         feature = points.new_zeros(points.shape[0], width)
         for k in torch.unique(category).tolist():
             rows = (category == k).nonzero(as_tuple=True)[0]

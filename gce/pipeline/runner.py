@@ -169,7 +169,7 @@ class Pipeline:
             prepare = getattr(data.build_class(loaded.registry), "prepare", None)
             if prepare is not None:
                 prepare(data.config, log)
-        self._stages = {name: stage_class(name)(loaded) for name in recipe.stages}
+        self._stages: dict[str, Stage] = {name: stage_class(name)(loaded) for name in recipe.stages}
         self._hashes: dict[str, str] = {}
 
     def artifact_hash(self, name: str) -> str:

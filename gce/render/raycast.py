@@ -419,10 +419,13 @@ class RayCaster:
                 if len(sel) == 0:
                     continue
                 obj = self.objects[k]
+                texture = obj.texture
+                if texture is None:  # _textured lists only objects with a texture
+                    continue
                 inv = np.linalg.inv(np.asarray(obj.pose, dtype=np.float64))
                 local = _rotate(points[sel], inv[:3, :3]) + inv[:3, 3]
                 faces = index_tri[sel] - self._first_face[k]
-                albedo[sel] = np.asarray(obj.texture(local, faces), dtype=np.float64)
+                albedo[sel] = np.asarray(texture(local, faces), dtype=np.float64)
         return albedo
 
 

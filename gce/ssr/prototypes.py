@@ -43,7 +43,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -283,11 +283,13 @@ def render_views(instance: InstanceMesh, settings: PrototypesConfig) -> list[Ren
         face_colors = instance.face_colors
     caster = RayCaster(
         [RenderObject(instance.mesh, face_colors=face_colors, part_ids=instance.part_ids)],
-        background=tuple(int(c) for c in settings.background),
+        background=cast(tuple[int, int, int], tuple(int(c) for c in settings.background)),
     )
     side = settings.image_size
     lighting = Lighting(
-        position=None if settings.light_position is None else tuple(settings.light_position),
+        position=None
+        if settings.light_position is None
+        else cast(tuple[float, float, float], tuple(settings.light_position)),
         ambient=settings.ambient,
         diffuse=settings.diffuse,
         specular=settings.specular,

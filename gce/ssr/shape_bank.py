@@ -75,6 +75,9 @@ class ShapeBank(nn.Module):
                 f"are {tuple(prototypes.shape)}: c_sem must be (K={k}, I={i}, C). Rebuild the "
                 "prototypes stage on this stage-1 artifact."
             )
+        self.prototypes: Tensor
+        self.basis: Tensor
+        self.semantics: Tensor
         self.register_buffer("prototypes", prototypes.detach().float().clone())
         self.register_buffer("basis", basis.detach().float().clone())
         semantic = semantics if semantics is not None else prototypes.new_zeros(k, i, 0)

@@ -24,12 +24,12 @@ import dataclasses
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from safetensors.torch import load_file, save_file
 
 from gce.errors import DataError
-from gce.models.shape_regressor import ShapeRegressor
+from gce.models.shape_regressor import CategoryLinear, ShapeRegressor
 from gce.registry import Registry, get_registry
 from gce.ssr.artifact_files import read_header
 
@@ -108,7 +108,9 @@ def save_stage2_artifact(directory: Path | str, artifact: Stage2Artifact) -> Pat
         "num_basis": regressor.num_basis,
         "scale_parametrisation": regressor.scale_parametrisation,
         "shared_encoder": regressor.shared_encoder,
-        "head_hidden": [layer.weight.shape[1] for layer in regressor.code_head.layers[:-1]],
+        "head_hidden": [
+            cast(CategoryLinear, layer).weight.shape[1] for layer in regressor.code_head.layers[:-1]
+        ],
         "encoder": artifact.encoder,
         "frame": artifact.frame,
         "input": INPUT_CONVENTION,

@@ -95,7 +95,12 @@ class GlooSyncBatchNorm(_BatchNorm):
         shape = [1, -1] + [1] * (input.dim() - 2)
         centred = input - mean.reshape(shape)
         var = _all_reduce_sum((centred * centred).sum(dims)) / total
-        if self.track_running_stats and self.running_mean is not None:
+        if (
+            self.track_running_stats
+            and self.running_mean is not None
+            and self.running_var is not None
+            and self.num_batches_tracked is not None
+        ):
             with torch.no_grad():
                 self.num_batches_tracked += 1
                 if self.momentum is None:

@@ -23,6 +23,7 @@ from typing import Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from lightning.pytorch.utilities.types import OptimizerLRScheduler
 from torch import Tensor
 
 from gce.config.recipe_schema import OptimizerConfig
@@ -136,7 +137,7 @@ class PoseTask(pl.LightningModule):
         )
         return terms["total"]
 
-    def configure_optimizers(self) -> dict[str, Any]:
+    def configure_optimizers(self) -> OptimizerLRScheduler:
         """Adam + per-iteration CyclicLR triangular2."""
         config = self.optimizer_config
         trainable = [p for p in self.parameters() if p.requires_grad]
@@ -179,7 +180,8 @@ class PoseTask(pl.LightningModule):
         self._collect(batch, "test")
 
     def _result_dicts(self, split: str, dataset_key: str) -> list[tuple[str, dict[str, Any]]]:
-        dataset = self.trainer.datamodule.datasets[dataset_key]
+        datamodule = self.trainer.datamodule  # type: ignore[attr-defined]  # set by Trainer.fit
+        dataset = datamodule.datasets[dataset_key]
         by_image: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for record in self._records.pop(split, []):
             by_image[record["key"]].append(record)
@@ -215,7 +217,7 @@ class PoseTask(pl.LightningModule):
         Rank zero only. PNGs go to ``<log dir>/images/epoch_XXXX/``; loggers with a
         ``log_image`` method (wandb) get them too. Drawing lives in :mod:`gce.viz.overlays`.
         """
-        datamodule = getattr(self.trainer, "datamodule", None)
+        datamodule: Any = getattr(self.trainer, "datamodule", None)
         dataset = getattr(datamodule, "datasets", {}).get("val")
         if not self.validation_image_frames or dataset is None or not self.trainer.is_global_zero:
             return

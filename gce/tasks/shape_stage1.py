@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from typing import Any
+from typing import Any, cast
 
 import lightning.pytorch as pl
 import torch
@@ -106,7 +106,9 @@ class ShapeStage1Task(pl.LightningModule):
         self.codes = InstanceCodes(
             len(self.instances), config.num_basis, config.code_init_std, config.seed
         )
+        self.initialised: Tensor
         self.register_buffer("initialised", torch.tensor(False))
+        self.instance_chamfer: Tensor
         self.register_buffer("instance_chamfer", torch.full((len(self.instances),), float("nan")))
         phases = phase_names(config.num_basis, config.scale_phase)
         self.curricula = [
@@ -221,7 +223,7 @@ class ShapeStage1Task(pl.LightningModule):
             mask = (active < self.model.active_basis[category].unsqueeze(1)).to(codes.dtype)
             terms["code_l2"] = self.config.code_regularisation * (codes * mask).pow(2).mean()
         check_training_loss(self, terms, batch_idx)
-        loss = sum(terms.values())
+        loss = cast(Tensor, sum(terms.values()))
         detached = chamfer.detach().double()
         ones = torch.ones_like(detached)
         self._accumulators = [t.to(detached.device) for t in self._accumulators]

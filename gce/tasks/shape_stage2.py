@@ -78,11 +78,17 @@ class ShapeStage2Task(pl.LightningModule):
         self.config, self.regressor = config, regressor
         self.model_ids = [item.model_id for item in stage1.instances]
         category, codes, scale, _ = stage1.code_table()
+        self.prototypes: Tensor
         self.register_buffer("prototypes", stage1.prototypes.float().clone())
+        self.basis: Tensor
         self.register_buffer("basis", stage1.basis.float().clone())
+        self.table_category: Tensor
         self.register_buffer("table_category", category)
+        self.table_codes: Tensor
         self.register_buffer("table_codes", codes)
+        self.table_scale: Tensor
         self.register_buffer("table_scale", scale)
+        self.targets: Tensor
         self.register_buffer("targets", targets.float())
 
     def decode(self, category: Tensor, codes: Tensor, scale: Tensor) -> Tensor:

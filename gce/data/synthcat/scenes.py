@@ -19,6 +19,7 @@ World frame: the table top is the plane y = 0, +y up; objects stand upright (obj
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -135,7 +136,7 @@ def sample_layout(shapes: list[SynthShape], rng: np.random.Generator) -> SceneLa
         light_position=np.array(
             [rng.uniform(-0.6, 0.6), rng.uniform(0.9, 1.6), rng.uniform(-0.6, 0.6)]
         ),
-        background=tuple(int(c) for c in rng.integers(60, 200, size=3)),
+        background=cast(tuple[int, int, int], tuple(int(c) for c in rng.integers(60, 200, size=3))),
     )
 
 
@@ -224,7 +225,8 @@ def sample_camera(
     scale = 4
     K_small = K.copy()
     K_small[:2] /= scale
-    best, best_score = None, -1
+    best: np.ndarray | None = None
+    best_score = -1
     n = len(layout.objects)
     for _ in range(tries):
         pose = _sample_pose(layout, K, height, rng)
@@ -237,6 +239,8 @@ def sample_camera(
             return pose
         if score > best_score:
             best, best_score = pose, score
+    if best is None:
+        raise ValueError(f"no camera pose drawn: tries must be at least 1, got {tries}")
     return best
 
 

@@ -23,8 +23,10 @@ SynthCat's ``parts/*.png`` maps (0 = no object).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast, overload
 
 import numpy as np
 import trimesh
@@ -83,6 +85,10 @@ def class_id(category: str) -> int:
     return CATEGORIES.index(category) + 1
 
 
+@overload
+def global_part_id(category: str, local_part: int) -> int: ...
+@overload
+def global_part_id(category: str, local_part: np.ndarray) -> np.ndarray: ...
 def global_part_id(category: str, local_part: int | np.ndarray) -> int | np.ndarray:
     """Global part id (1..NUM_GLOBAL_PARTS-1) of a category's local part id; 0 means none."""
     return _PART_OFFSETS[category] + local_part
@@ -240,7 +246,7 @@ def _arc(
 
 # ----------------------------------------------------------------------------- categories
 
-Parts = list[tuple[trimesh.Trimesh, int]]
+Parts = list[tuple[trimesh.Trimesh, int | np.ndarray]]
 
 
 def _box(rng: np.random.Generator) -> Parts:
@@ -543,8 +549,8 @@ def build_instance(category: str, index: int, seed: int) -> SynthShape:
     for mesh, part in parts:
         meshes.append(mesh)
         ids.append(np.broadcast_to(np.asarray(part, dtype=np.uint8), (len(mesh.faces),)))
-    mesh = trimesh.util.concatenate(meshes)
-    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    merged = cast(trimesh.Trimesh, trimesh.util.concatenate(meshes))
+    mesh = trimesh.Trimesh(merged.vertices, merged.faces, process=False)
     part_ids = np.concatenate(ids).astype(np.uint8)
     mesh.apply_translation(-mesh.bounds.mean(axis=0))
     base = np.asarray(PART_COLORS[category], dtype=np.float64)
@@ -561,7 +567,7 @@ def build_instance(category: str, index: int, seed: int) -> SynthShape:
     )
 
 
-def export_model(shape: SynthShape, models_root: str | object) -> None:
+def export_model(shape: SynthShape, models_root: str | os.PathLike[str]) -> None:
     """Write ``<root>/<cat>/<cat>-<name>.obj`` and the per-face ``<cat>-<name>.parts.npy``.
 
     The OBJ holds geometry only (no normals, no materials), like HouseCat6D's models; the face

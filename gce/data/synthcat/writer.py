@@ -365,7 +365,7 @@ def _prepare_root(root: Path, config: SynthConfig, force: bool) -> bool:
         and old.get("config") == wanted["config"]
         and old.get("version") == FORMAT_VERSION
     )
-    if same and old.get("complete"):
+    if same and old is not None and old.get("complete"):
         return True
     if same:  # an interrupted run with the same parameters: regenerate it deterministically
         return False

@@ -122,10 +122,13 @@ class SynthCatPartsOracle(ImageEncoder):
         self.out_dim = config.dim
         self.patch_size = config.patch_size
         gen = torch.Generator().manual_seed(config.seed)
+        self.table: Tensor
         self.register_buffer(
             "table", _part_table(config.num_parts, config.dim, gen), persistent=False
         )
+        self.key_map: Tensor
         self.register_buffer("key_map", _orthonormal(config.dim, config.dim, gen), persistent=False)
+        self.value_map: Tensor
         self.register_buffer(
             "value_map", _orthonormal(config.dim, config.dim, gen), persistent=False
         )

@@ -32,7 +32,7 @@ level (:func:`gce.geometry.pointops.farthest_point_sample_with_sq_dist`).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -92,8 +92,9 @@ class _Layer(nn.Module):
     def folded(self) -> tuple[Tensor, Tensor]:
         """Weight and bias with the eval-mode BatchNorm folded in."""
         bn = self.normlayer.bn
-        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-        return self.conv.weight * scale[:, None], bn.bias - bn.running_mean * scale
+        running_mean, running_var = cast(Tensor, bn.running_mean), cast(Tensor, bn.running_var)
+        scale = bn.weight * torch.rsqrt(running_var + bn.eps)
+        return self.conv.weight * scale[:, None], bn.bias - running_mean * scale
 
     def normalise(self, x: Tensor) -> Tensor:
         """Training-mode BatchNorm of channels-last ``(..., C)`` pre-activations."""
@@ -188,9 +189,11 @@ class _SetAbstractionMSG(nn.Module):
         for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps, strict=True):
             idx = ball_query_from_sq_dist(radius, nsample, sq_dist)
             if self.layout == "channels_last":
-                outs.append(self._scale_channels_last(mlp, xyz, new_xyz, features, idx))
+                outs.append(
+                    self._scale_channels_last(cast(_SharedMLP, mlp), xyz, new_xyz, features, idx)
+                )
             else:
-                outs.append(self._scale_conv2d(mlp, xyz, new_xyz, features, idx))
+                outs.append(self._scale_conv2d(cast(_SharedMLP, mlp), xyz, new_xyz, features, idx))
         return new_xyz, torch.cat(outs, dim=-1), sq_dist
 
     def _scale_channels_last(
@@ -407,7 +410,7 @@ class PointNet2MSG(PointEncoder):
                 coarse,
                 tables[level],
             )
-        return coarse
+        return cast(Tensor, coarse)  # the coarsest level always has features
 
     def _check_inputs(self, xyz: Tensor, features: Tensor | None) -> None:
         if xyz.ndim != 3 or xyz.shape[-1] != 3:

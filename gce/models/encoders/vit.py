@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Iterable
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -200,6 +201,7 @@ class VisionTransformer(nn.Module):
         pos = self.pos_embed.float()
         patch_pos = pos[:, 1:].reshape(1, side, side, -1).permute(0, 3, 1, 2)
         offset = self.arch.interpolate_offset
+        resize: dict[str, Any]
         if offset:
             resize = {"scale_factor": ((grid_h + offset) / side, (grid_w + offset) / side)}
         else:
@@ -255,7 +257,7 @@ class VisionTransformer(nn.Module):
         x, grid = self.prepare_tokens(images)
         for block in self.blocks[:-1]:
             x = block(x)
-        last = self.blocks[-1]
+        last = cast(Block, self.blocks[-1])
         out: dict[str, Tensor] = {}
         if wanted & {"prenorm", "normed"}:
             x, k, v = last.forward_with_kv(x)

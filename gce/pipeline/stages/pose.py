@@ -129,7 +129,9 @@ class PoseStage(Stage):
         datamodule, network = self.build(context.inputs)
         context.log(describe_encoders(network))
         datamodule.setup("fit")
-        extra = {"limit_train_batches": pose.steps_per_epoch} if pose.steps_per_epoch else {}
+        extra: dict[str, Any] = (
+            {"limit_train_batches": pose.steps_per_epoch} if pose.steps_per_epoch else {}
+        )
         trainer = build_trainer(
             self.loaded,
             self.name,

@@ -189,6 +189,7 @@ class ShapeStage2Stage(Stage):
         # per-category encoders: a batch leaves some unused (DDP must look for them), and each
         # process runs another set, so synchronised BatchNorm would pair mismatched layers
         per_category = not section.shared_encoder
+        options: dict[str, Any] = {"sync_batchnorm": False} if per_category else {}
         trainer = build_trainer(
             self.loaded,
             self.name,
@@ -196,7 +197,7 @@ class ShapeStage2Stage(Stage):
             context.run_name,
             section.epochs,
             find_unused_parameters=per_category,
-            **({"sync_batchnorm": False} if per_category else {}),
+            **options,
         )
         trainer.fit(task, datamodule=datamodule, ckpt_path=context.resume_from)
         config = json.loads(canonical_json(section))
