@@ -1,4 +1,5 @@
-# One-line entry points of the README: `make demo` (the main job) and `make test` (the suite).
+# One-line entry points of the README: `make demo` (the main job), `make test` (the suite) and
+# `make check` (what CI runs: lint + typecheck + test).
 # Both create the virtual environment on first use. Variables:
 #   VENV         where the environment lives (default .venv)
 #   PYTHON       interpreter that creates it (default python3)
@@ -11,7 +12,7 @@ TORCH_INDEX ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.gce-installed
 
-.PHONY: install demo example-eval test lint
+.PHONY: install demo example-eval test lint typecheck check
 
 install: $(STAMP)
 
@@ -36,3 +37,10 @@ test: install
 lint: install
 	$(BIN)/ruff check gce tests tools plugins
 	$(BIN)/ruff format --check gce tests tools plugins
+
+# mypy --check-untyped-defs on gce/ (settings in pyproject.toml [tool.mypy])
+typecheck: install
+	$(BIN)/mypy --check-untyped-defs gce
+
+# CI's command: lint, format check, type check, then the suite
+check: lint typecheck test
