@@ -1,7 +1,8 @@
 """Map-style datasets over a reader: pose samples, complete CAD clouds, the epoch sampler.
 
 - :class:`PoseDataset`: training draws **one random instance per image** per epoch (AG-Pose
-  §3.2); evaluation has one item per (frame, instance) with more than ``min_pixels`` valid
+  ``provider/housecat6d_dataset.py``); evaluation has one item per (frame, instance) with more than
+  ``min_pixels`` valid
   depth pixels in its crop, filtered when the index is built so batches stay full (the
   filtered instances stay in ``frame_ground_truth`` as misses).
 - :class:`ShapeCloudDataset`: stage-1 complete clouds of the training instances, a fresh FPS

@@ -1,4 +1,4 @@
-"""Global Context Enhanced (GCE) feature fusion (paper §3.4, eqs. 10-14) and the no-op fusion.
+"""Global Context Enhanced (GCE) feature fusion (paper §3.3, eqs. 10-14) and the no-op fusion.
 
 GCE fusion enriches the keypoint features F_kpt (B, M, C) with the global context of the
 semantic shape reconstruction P_global (B, I, 3) and its semantic features c_sem (B, I, Cs):

@@ -1,6 +1,6 @@
 """Prediction heads after the keypoint features: NOCS, partial-cloud reconstruction, pose/size.
 
-Paper §3.4 (NOCS after the self-attention module and MLP, reconstruction module) and §3.5
+Paper §3.3 (NOCS after the self-attention module and MLP, reconstruction module) and §3.4
 (pose and size regression), in AG-Pose's implementation (``model/Net_modules.py``):
 
 - :class:`NOCSPredictor`: ``nocs_mlp`` (Conv1d+BN) -> 2 pre-LN self-attention blocks ->

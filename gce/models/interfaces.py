@@ -17,7 +17,7 @@ The contracts (B = batch, N = observed points, K = keypoints, I = prior points):
   -> feature map ``(B, out_dim, H // patch_size, W // patch_size)``.
 - :class:`PointEncoder` (``gce.encoders``): ``forward(xyz (B, N, 3), features (B, N, in_features)
   or None)`` -> per-point features ``(B, N, out_dim)``.
-- :class:`Fusion` (``gce.fusions``, paper §3.4, eqs. 10-14): ``forward(keypoint_xyz (B, K, 3),
+- :class:`Fusion` (``gce.fusions``, paper §3.3, eqs. 10-14): ``forward(keypoint_xyz (B, K, 3),
   keypoint_features (B, K, C), global_xyz (B, I, 3) or None, global_features (B, I, Cg) or
   None)`` -> enhanced keypoint features ``(B, K, C)``.
 - :class:`Prior` (``gce.priors``, paper §3.2-3.3 and Table 2): ``forward(observed_xyz (B, N, 3)
@@ -117,7 +117,7 @@ class PointEncoder(Component):
 
 
 class Fusion(Component):
-    """How keypoint features take in the global context (paper §3.4).
+    """How keypoint features take in the global context (paper §3.3).
 
     Attributes:
         prototype_tokens: Image-encoder token type the semantic prototype must be built from

@@ -1,6 +1,6 @@
 """Training losses of the pose network: the paper's reading (default) and AG-Pose's.
 
-**Paper** (GCE-Pose §3.1, §3.4, §3.6, eqs. 1-3, 17-20; appendix: τ1 = 0.1, τ2 = 0.2,
+**Paper** (GCE-Pose §3.1, §3.3, §3.5, eqs. 1-3, 17-20; appendix: τ1 = 0.1, τ2 = 0.2,
 λ = (2, 2, 15, 0.3, 0.3)):
 
 ``L_all = 2·L_ocd + 2·L_div + 15·L_rec + 0.3·L_nocs + 0.3·L_pose``

@@ -13,7 +13,8 @@ Conventions follow HouseCat6D's ``obj_models_small_size_final``
   equal the label ``gt_scales``;
 - **+y is up** (the object rests on the plane y = -extent_y / 2); bottle, can and glass are
   surfaces of revolution about y, the symmetric classes of AG-Pose and the HouseCat6D
-  evaluation (§1.3, §3.3). Long flat objects (remote, cutlery, tube, shoe) lie along z; the cup
+  evaluation (docs/reference-behaviour.md#symmetric-classes). Long flat objects (remote, cutlery,
+  tube, shoe) lie along z; the cup
   handle and the teapot spout point to +x.
 
 Each face carries a *local* part id (0..P-1 within its category, the order of

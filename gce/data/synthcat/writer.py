@@ -75,7 +75,7 @@ class SynthConfig:
             (never trained on, never in the test scenes), so validation measures unseen
             instances without touching the test split. 0: val scenes show training instances.
         test_scenes: Number of ``test_scene*`` (held-out instances).
-        categories: Categories to generate, in HouseCat6D order; ids stay those of §1.5.
+        categories: Categories to generate, in HouseCat6D order; ids stay HouseCat6D's.
         objects_per_scene: (min, max) objects per scene (capped by the instances available).
         depth_noise: Sensor-like depth noise and holes.
     """
@@ -266,7 +266,8 @@ def write_scene_files(scene_dir: Path, layout: SceneLayout, K: np.ndarray) -> No
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     np.savetxt(scene_dir / "intrinsics.txt", K, fmt="%.6f")
     lines = [f"{o.instance_id} {class_id(o.shape.category)} {o.shape.name}" for o in layout.objects]
-    (scene_dir / "meta.txt").write_text("\n".join(lines))  # no final newline (§1.2)
+    # no final newline: the reference readers count objects as newlines + 1
+    (scene_dir / "meta.txt").write_text("\n".join(lines))
     for o in layout.objects:
         np.savetxt(scene_dir / "obj_pose_final" / f"{o.shape.name}.txt", o.obj_to_world, fmt="%.8f")
 
@@ -417,7 +418,7 @@ def generate(
 
     Args:
         out_dir: Dataset root (created). Its path should not contain ``rgb``: HouseCat6D
-            readers derive the other paths by replacing ``rgb`` in the rgb path (§1.2).
+            readers derive the other paths by replacing ``rgb`` in the rgb path.
         scenes: Training scenes.
         frames_per_scene: Frames per scene.
         instances_per_category: Training instances per category.
