@@ -1,7 +1,8 @@
 # Local hooks only: they run the tools of the project's own environment (`make install`), so a
 # commit is checked exactly as CI checks it and nothing is downloaded. Install the hooks with
-#   .venv/bin/pre-commit install        (pip install pre-commit into the venv first)
-# or run them by hand with `make lint typecheck`.
+#   .venv/bin/pre-commit install --hook-type pre-commit --hook-type commit-msg
+# (pip install pre-commit into the venv first), or run the checks by hand: `make lint typecheck`.
+default_stages: [pre-commit]
 repos:
   - repo: local
     hooks:
@@ -23,3 +24,9 @@ repos:
         language: system
         pass_filenames: false
         files: ^(gce/.*\.py|pyproject\.toml)$
+      - id: commit-subject-length
+        name: commit subject at most 72 characters (details in the body)
+        language: pygrep
+        entry: '\A[^\n]{73,}'
+        args: [--multiline]
+        stages: [commit-msg]
