@@ -1,4 +1,4 @@
-"""Pre-LN attention blocks of AG-Pose's keypoint detector and NOCS head (``model/modules.py``).
+"""Pre-LN attention blocks of AG-Pose's keypoint detector and NOCS head (``model/Net_modules.py``).
 
 - :class:`MultiheadAttention`: a drop-in for ``nn.MultiheadAttention(d, h, batch_first=True)``
   (same parameter names and shapes: ``in_proj_weight`` (3d, d) packing ``[W_q; W_k; W_v]``,
