@@ -1,4 +1,4 @@
-"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--print-config]``.
+"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--no-wait]``.
 
 Runs the recipe's stages in order (paper §3: shape_stage1 -> prototypes -> shape_stage2 ->
 pose), skipping every stage whose artifact is already in the store.
@@ -8,6 +8,10 @@ stage's artifact is not written, its run directory keeps ``checkpoints/last.ckpt
 last finished epoch, the message says where and how to continue, and the exit code is 130
 (SIGINT) or 143 (SIGTERM). ``--resume`` continues the interrupted stage from that checkpoint
 and reaches exactly what an uninterrupted run gives (see docs/robustness.md).
+
+A stage that trains holds the lock of its artifact (:mod:`gce.pipeline.lock`): a second
+``gce fit`` of the same stage waits, naming the holder, and then reuses what it finished;
+``--no-wait`` makes it fail with exit code 2 instead.
 """
 
 from __future__ import annotations
@@ -42,6 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue an interrupted stage from the last.ckpt of its run directory",
     )
     parser.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="fail (exit 2) instead of waiting when another process trains the same artifact",
+    )
+    parser.add_argument(
         "--print-config", action="store_true", help="print the resolved recipe and exit"
     )
 
@@ -56,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         with stop_on_signals():
             pipeline = Pipeline(loaded, log=console.print)
-            results = pipeline.run(args.stage, args.force, resume=args.resume)
+            results = pipeline.run(
+                args.stage, args.force, resume=args.resume, wait=not args.no_wait
+            )
     except Interrupted as interrupted:
         sys.stderr.write(f"error: {interrupt_message(interrupted, loaded, args.stage)}\n")
         return interrupted.exit_code

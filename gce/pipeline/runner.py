@@ -16,6 +16,12 @@ directory of the same artifact hash that holds ``checkpoints/last.ckpt`` (the ep
 checkpoint: :attr:`StageContext.resume_from`, handed to ``Trainer.fit(ckpt_path=...)``). An
 :class:`~gce.tasks.interrupt.Interrupted` passing a stage is tagged with the stage and its run
 directory, for the message of ``gce fit``.
+
+Concurrency: a stage that has to train takes the lock of its artifact hash first
+(:func:`gce.pipeline.lock.artifact_lock`, a lock file that also works on a shared
+filesystem). A second ``gce fit`` of the same artifact waits, saying who holds it (or fails
+at once with ``wait=False``, ``gce fit --no-wait``); once it holds the lock it looks in the
+store again and reuses the artifact the holder finished.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import Any, ClassVar
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
+from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.store import Artifact, ArtifactStore, artifact_hash, fingerprint_data
 from gce.tasks.interrupt import Interrupted
 
@@ -238,7 +245,11 @@ class Pipeline:
         return None
 
     def run(
-        self, only: Sequence[str] = (), force: bool = False, resume: bool = False
+        self,
+        only: Sequence[str] = (),
+        force: bool = False,
+        resume: bool = False,
+        wait: bool = True,
     ) -> list[StageResult]:
         """Run the recipe's stages (or only the named ones) in pipeline order.
 
@@ -248,9 +259,12 @@ class Pipeline:
             resume: Continue a stage from the ``last.ckpt`` of its newest unfinished run
                 directory (:meth:`resumable_run`) instead of starting it afresh (ignored
                 with ``force``).
+            wait: Wait while another process trains the same artifact; False raises
+                :class:`~gce.pipeline.lock.LockHeldError` instead (``gce fit --no-wait``).
 
         Raises:
             UserError: A named stage is not in the recipe, or an input artifact is missing.
+            LockHeldError: ``wait`` is False and another process trains a stage's artifact.
         """
         for name in only:
             if name not in self._stages:
@@ -260,11 +274,12 @@ class Pipeline:
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
         results = []
         for name in selected:
-            results.append(self._run_stage(name, force, resume))
+            results.append(self._run_stage(name, force, resume, wait))
         return results
 
-    def _run_stage(self, name: str, force: bool, resume: bool = False) -> StageResult:
-        stage = self._stages[name]
+    def _run_stage(
+        self, name: str, force: bool, resume: bool = False, wait: bool = True
+    ) -> StageResult:
         digest = self.artifact_hash(name)
         existing = self.store.get(name, digest)
         if existing is not None and not force:
@@ -272,6 +287,21 @@ class Pipeline:
                 f"[{name}] skipped: artifact {digest} exists ({existing.path}); --force reruns it"
             )
             return StageResult(name, existing, True, None)
+        if not is_rank_zero():  # DDP ranks > 0 follow rank 0, which holds the lock
+            return self._train_stage(name, digest, force, resume)
+        lock = artifact_lock(self.store.root, name, digest)
+        with lock.hold(wait, log=lambda line: self.log(f"[{name}] {line}")):
+            existing = self.store.get(name, digest)
+            if existing is not None and not force:
+                self.log(
+                    f"[{name}] reused: artifact {digest} was finished by the process this one "
+                    f"waited for ({existing.path})"
+                )
+                return StageResult(name, existing, True, None)
+            return self._train_stage(name, digest, force, resume)
+
+    def _train_stage(self, name: str, digest: str, force: bool, resume: bool) -> StageResult:
+        stage = self._stages[name]
         inputs = self.inputs(name)
         run_dir = None if force else self.resumable_run(name)
         if run_dir is not None and resume:

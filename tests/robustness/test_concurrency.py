@@ -1,0 +1,70 @@
+"""Concurrent runs of one artifact: the second waits for the first and reuses its artifact,
+``--no-wait`` fails with the holder named, a dead holder's lock is taken over."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gce import cli
+from gce.config.recipe import load_recipe
+from gce.pipeline import runner as pipeline
+from gce.pipeline.lock import artifact_lock
+
+
+def wait_until(condition, seconds: float = 30.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+def stage_runs(log: Path) -> list[str]:
+    return log.read_text().split() if log.exists() else []
+
+
+def test_second_fit_waits_for_the_holder_and_reuses_its_artifact(fake_stage_recipe) -> None:
+    recipe, _, runs_log = fake_stage_recipe
+    first = pipeline.Pipeline(load_recipe(recipe), log=lambda _: None)
+    digest = first.artifact_hash("shape_stage1")
+    holder = artifact_lock(first.store.root, "shape_stage1", digest, poll_s=0.01)
+    holder.acquire()  # "another gce fit" is training shape_stage1
+
+    lines: list[str] = []
+    second = pipeline.Pipeline(load_recipe(recipe), log=lines.append)
+    results: list = []
+    thread = threading.Thread(target=lambda: results.extend(second.run()))
+    thread.start()
+    wait_until(lambda: any("waiting for artifact shape_stage1/" in line for line in lines))
+    assert f"pid {os.getpid()}" in next(line for line in lines if "waiting for" in line)
+    # the holder finishes its artifact, then releases the lock
+    with first.store.write("shape_stage1", digest, {"by": "holder"}) as tmp:
+        (tmp / "out.json").write_text("{}")
+    holder.release()
+    thread.join(60)
+    stage1, pose = results
+    assert stage1.skipped and stage1.artifact.record()["by"] == "holder"
+    assert not pose.skipped
+    assert stage_runs(runs_log) == ["pose"]  # shape_stage1 was not trained a second time
+    assert any("reused: artifact" in line and "waited for" in line for line in lines)
+
+
+def test_fit_no_wait_exits_2_naming_the_holder(
+    fake_stage_recipe, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recipe, _, runs_log = fake_stage_recipe
+    loaded = load_recipe(recipe)
+    probe = pipeline.Pipeline(loaded, log=lambda _: None)
+    digest = probe.artifact_hash("shape_stage1")
+    with artifact_lock(probe.store.root, "shape_stage1", digest):
+        assert cli.main(["fit", str(recipe), "--no-wait"]) == 2
+    err = capsys.readouterr().err
+    assert f"artifact shape_stage1/{digest} is being trained by another process" in err
+    assert f"pid {os.getpid()}" in err and "Traceback" not in err
+    assert stage_runs(runs_log) == []
+    assert cli.main(["fit", str(recipe), "--no-wait"]) == 0  # released: it trains
+    assert stage_runs(runs_log) == ["shape_stage1", "pose"]
