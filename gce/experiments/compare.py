@@ -30,6 +30,7 @@ import numpy as np
 import yaml
 
 from gce.errors import UserError
+from gce.experiments.sweep import read_state
 from gce.registry import nearest
 
 RECORD = "artifact.json"
@@ -166,7 +167,7 @@ def _from_run_dir(path: Path) -> Path | None:
 
 
 def _from_sweep(path: Path) -> list[RunMetrics]:
-    state = json.loads((path / SWEEP_FILE).read_text(encoding="utf-8"))
+    state = read_state(path / SWEEP_FILE)
     stage = state.get("final_stage", "pose")
     keys = state.get("grid", {}).get("seed_keys") or None
     runs = []

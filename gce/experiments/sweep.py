@@ -13,19 +13,38 @@ keep their own seeds, so their artifacts (the shape stages, paper §3.2) hash th
 every seed and are trained once per sweep by the content-addressed store
 (:mod:`gce.pipeline.store`). ``--seed-keys`` changes the keys a seed sets.
 
+Labels and names: a grid value may carry a label, ``LABEL:VALUE``
+(``pose.fusion=key:{name: gce_key},value:{name: gce_value}``); the label starts with a
+letter or ``_`` and the value follows the colon without a space (quote a value that must keep
+such a prefix: ``'a:b'``). A point is named by its grid keys and value labels
+(``pose.fusion=key+seed=0``); a value without a label shows as a short label of its own
+(a component node as its ``name``, :func:`gce.pipeline.naming.value_label`), with a hash
+suffix only where two values of one axis would otherwise look the same. That name is also
+the point's run name (``GCE_RUN_NAME``) for loggers and wandb.
+
 Resuming: a point is done when its last stage's artifact is in the store; rerunning the same
-command skips done points and retries failed ones. With ``--jobs N`` a point waits while a
-running point is still training an upstream artifact it needs, so a shared artifact is never
-trained twice concurrently.
+command skips done points and reruns the others; a point that was interrupted (or failed)
+after it started is rerun with ``gce fit --resume``, so it continues from its last
+epoch-boundary checkpoint. With ``--jobs N`` a point waits while a running point is still
+training an upstream artifact it needs, so a shared artifact is never trained twice
+concurrently. A point whose artifacts are locked by a live process (an orphan of an earlier
+sweep, another ``gce fit``, a SLURM job; :mod:`gce.pipeline.lock`) is not started beside it:
+the sweep waits for the lock, then reuses what that process finished.
+
+Stopping: SIGINT / SIGTERM stop the sweep's running points (their whole process groups, with
+SIGTERM: ``gce fit`` keeps its checkpoint), record them as ``interrupted`` and exit with 128 +
+the signal number; a sweep killed outright takes its children with it
+(:mod:`gce.experiments.launch`).
 
 State lives in ``<paths.runs>/sweeps/<name>/``: ``sweep.json`` (grid, per-point status
-pending / running / done / failed, exit code, error tail, artifact hash and path per stage,
-wall time; rewritten atomically after every change) and ``logs/<point>.log`` (each point's
-full output).
+pending / running / done / failed / interrupted, exit code, error tail, attempts, launcher and
+job id, artifact hash and path per stage, wall time; rewritten atomically after every change)
+and ``logs/<point>.log`` (each point's full output, one section per attempt).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as dt
 import hashlib
@@ -33,24 +52,46 @@ import itertools
 import json
 import os
 import re
-import subprocess
-import sys
-import threading
+import shlex
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from gce.config.recipe import LoadedRecipe, load_recipe
 from gce.errors import DataError, RecipeError, UserError
+from gce.experiments.launch import (
+    INTERRUPTED_CODES,
+    Handle,
+    Launcher,
+    ThreadHandle,
+    launch_subprocess,
+)
+from gce.pipeline import naming
+from gce.pipeline.lock import Holder, artifact_lock
+from gce.pipeline.runner import RUN_NAME_ENV
+from gce.tasks.interrupt import Interrupted, stop_on_signals
 
 SWEEP_FILE = "sweep.json"
 LOGS_DIR = "logs"
 ERROR_TAIL_LINES = 30
 GROUP_ENV = "GCE_WANDB_GROUP"  # read by gce.tasks.tracking
+STATUSES = ("pending", "running", "done", "failed", "interrupted")
 _NAME_CHARS = re.compile(r"[^A-Za-z0-9._=+-]+")
-_MAX_NAME = 100
-_CARRIED = ("status", "returncode", "error", "started", "finished", "wall_s", "artifacts")
+_LABEL = re.compile(r"([A-Za-z_][A-Za-z0-9_.-]*):(?=\S)(.+)", re.DOTALL)
+_CARRIED = (
+    "status",
+    "returncode",
+    "error",
+    "started",
+    "finished",
+    "wall_s",
+    "artifacts",
+    "attempts",
+    "resumed",
+    "launcher",
+    "job_id",
+)
 
 
 # ----------------------------------------------------------------------------- grid
@@ -142,20 +183,48 @@ def default_seed_keys(loaded: LoadedRecipe) -> list[str]:
     return ["seed", f"{loaded.recipe.stages[-1]}.seed"]
 
 
+def split_label(value: str) -> tuple[str | None, str]:
+    """Split a grid value into its label and the value: ``key:{name: x}`` -> ``("key", ...)``.
+
+    A label starts with a letter or ``_``, holds letters, digits, ``_ . -``, and is followed by
+    ``:`` and the value without a space; anything else has no label (``{a: 1}``, ``'a:b'``,
+    ``12:30``, ``a: b``).
+    """
+    match = _LABEL.fullmatch(value)
+    return (match.group(1), match.group(2)) if match else (None, value)
+
+
+def axis_labels(key: str, values: Sequence[str]) -> list[str]:
+    """The label of each value of one axis: its own, else a short one, made unique by hash.
+
+    Raises:
+        RecipeError: Two values carry the same explicit label.
+    """
+    split = [split_label(v) for v in values]
+    given = [label for label, _ in split if label is not None]
+    repeated = sorted({label for label in given if given.count(label) > 1})
+    if repeated:
+        raise RecipeError(
+            f"grid axis '{key}': the label '{repeated[0]}' is given to two values; give each "
+            "value its own label (label:value)."
+        )
+    labels = [label or naming.value_label(value) for label, value in split]
+    for index, ((label, value), shown) in enumerate(zip(split, labels, strict=True)):
+        if label is None and labels.count(shown) > 1:
+            labels[index] = f"{shown}-{naming.value_hash(value)}"
+    return labels
+
+
 def point_name(overrides: Sequence[str]) -> str:
     """A file-name-safe name for a grid point, from its overrides (``base`` when none).
 
-    ``["pose.fusion=gce_key", "seed=0"]`` -> ``pose.fusion=gce_key+seed=0`` (a point's seed
-    appears once as ``seed=S`` whichever keys it sets); over-long names
+    ``["pose.fusion={name: gce_key}", "seed=0"]`` -> ``pose.fusion=gce_key+seed=0``: each
+    value shows as its short label (:func:`gce.pipeline.naming.value_label`); over-long names
     are cut and made unique with a hash of the overrides.
     """
     if not overrides:
         return "base"
-    name = "+".join(_NAME_CHARS.sub("_", o) for o in overrides)
-    if len(name) > _MAX_NAME:
-        digest = hashlib.sha256("\0".join(overrides).encode()).hexdigest()[:8]
-        name = f"{name[: _MAX_NAME - 9]}-{digest}"
-    return name
+    return naming.compact_name([naming.override_label(o) for o in overrides], overrides)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,7 +232,7 @@ class GridPoint:
     """One point of a sweep.
 
     Attributes:
-        name: File-name-safe name (:func:`point_name` of ``overrides``).
+        name: File-name-safe name from its grid keys and value labels (:func:`expand_grid`).
         overrides: This point's grid and seed overrides (the fixed ones come first at run time).
         seed: The seed this point sets, or None without ``--seeds``.
     """
@@ -184,7 +253,8 @@ def expand_grid(
         seed_keys: Keys a seed sets (e.g. ``["seed", "pose.seed"]``).
 
     Raises:
-        RecipeError: A grid key is also a seed key, or two points get the same name.
+        RecipeError: A grid key is also a seed key, a label repeats, or two points get the
+            same name.
     """
     clash = sorted(set(axes) & set(seed_keys)) if seeds else []
     if clash:
@@ -193,13 +263,20 @@ def expand_grid(
             f"{', '.join(seed_keys)}); use one of them."
         )
     keys = list(axes)
+    labelled = {
+        k: list(zip(axis_labels(k, axes[k]), (split_label(v)[1] for v in axes[k]), strict=True))
+        for k in keys
+    }
     points = []
-    for combination in itertools.product(*(axes[k] for k in keys)):
-        grid = [f"{k}={v}" for k, v in zip(keys, combination, strict=True)]
+    for combination in itertools.product(*(labelled[k] for k in keys)):
+        pairs = list(zip(keys, combination, strict=True))
+        grid = [f"{k}={value}" for k, (_, value) in pairs]
+        shown = [f"{naming.safe(k)}={label}" for k, (label, _) in pairs]
         for seed in seeds or [None]:
             extra = [] if seed is None else [f"{k}={seed}" for k in seed_keys]
-            label = grid if seed is None else [*grid, f"seed={seed}"]
-            points.append(GridPoint(point_name(label), (*grid, *extra), seed))
+            parts = shown if seed is None else [*shown, f"seed={seed}"]
+            name = naming.compact_name(parts, [*grid, *extra]) if parts else "base"
+            points.append(GridPoint(name, (*grid, *extra), seed))
     names = [p.name for p in points]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
@@ -230,80 +307,8 @@ def parse_seeds(text: str | None) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- launching
-class Handle(Protocol):
-    """A launched grid point: ``poll()`` returns None while it runs, then its exit code."""
-
-    def poll(self) -> int | None:
-        """Return the exit code, or None while running."""
-
-    def terminate(self) -> None:
-        """Ask it to stop."""
-
-
-Launcher = Callable[[Path, Sequence[str], Path, Mapping[str, str]], Handle]
-"""``launch(recipe, overrides, log_path, env) -> Handle``."""
-
-
-class _Process:
-    """A ``gce fit`` child process writing its stdout and stderr into a log file."""
-
-    def __init__(self, command: list[str], log_path: Path, env: Mapping[str, str]) -> None:
-        self._log = log_path.open("w", encoding="utf-8")
-        self._log.write(f"$ {' '.join(command)}\n")
-        self._log.flush()
-        self._process = subprocess.Popen(
-            command, stdout=self._log, stderr=subprocess.STDOUT, env=dict(env)
-        )
-
-    def poll(self) -> int | None:
-        code = self._process.poll()
-        if code is not None and not self._log.closed:
-            self._log.close()
-        return code
-
-    def terminate(self) -> None:
-        self._process.terminate()
-        try:
-            self._process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self._process.kill()
-        self.poll()
-
-
-def launch_subprocess(
-    recipe: Path, overrides: Sequence[str], log_path: Path, env: Mapping[str, str]
-) -> Handle:
-    """Start ``python -m gce fit RECIPE overrides...`` (the default launcher)."""
-    command = [sys.executable, "-m", "gce", "fit", str(recipe), *overrides]
-    return _Process(command, log_path, env)
-
-
-class ThreadHandle:
-    """Runs ``target() -> exit code`` in a thread (an in-process launcher for tests, notebooks).
-
-    Args:
-        target: Returns the exit code; an exception counts as exit code 1.
-    """
-
-    def __init__(self, target: Callable[[], int]) -> None:
-        self._code: int | None = None
-
-        def body() -> None:
-            try:
-                self._code = int(target())
-            except BaseException:
-                self._code = 1
-
-        self._thread = threading.Thread(target=body, daemon=True)
-        self._thread.start()
-
-    def poll(self) -> int | None:
-        """Return the exit code once the thread ended."""
-        return None if self._thread.is_alive() else self._code
-
-    def terminate(self) -> None:
-        """Threads cannot be stopped; wait for it."""
-        self._thread.join()
+# the local launcher lives in gce.experiments.launch; these names are re-exported here
+__all__ = ["Handle", "Launcher", "Sweep", "ThreadHandle", "launch_subprocess"]
 
 
 # ----------------------------------------------------------------------------- sweep
@@ -315,6 +320,51 @@ def _tail(path: Path, lines: int = ERROR_TAIL_LINES) -> str:
     if not path.is_file():
         return ""
     return "\n".join(path.read_text(encoding="utf-8", errors="replace").splitlines()[-lines:])
+
+
+def read_state(path: Path) -> dict[str, Any]:
+    """Read and check a ``sweep.json``.
+
+    Raises:
+        UserError: The file is unreadable, truncated, or not a ``gce sweep`` state (says
+            what, where, and how to rebuild it).
+    """
+    fix = (
+        f"If it belongs to a gce sweep, delete it and rerun that `gce sweep` command: the state "
+        f"is rebuilt and finished points are found in the artifact store (nothing is retrained); "
+        f"otherwise move it out of {path.parent}."
+    )
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise UserError(f"{path} is not a gce sweep state file (not UTF-8 text). {fix}") from None
+    except json.JSONDecodeError as error:
+        raise UserError(
+            f"{path} is not valid JSON ({error.msg} at line {error.lineno}, column "
+            f"{error.colno}; truncated?). {fix}"
+        ) from None
+    except OSError as error:
+        raise UserError(f"{path} cannot be read ({error.strerror}). {fix}") from None
+    problem = None
+    if not isinstance(state, dict):
+        problem = f"it holds a JSON {type(state).__name__}, not an object"
+    elif not isinstance(state.get("grid"), dict):
+        problem = "it has no 'grid' object"
+    elif not isinstance(state.get("points"), list):
+        problem = "it has no 'points' list"
+    else:
+        for index, point in enumerate(state["points"]):
+            if not isinstance(point, dict):
+                problem = f"points[{index}] is not a point record"
+            elif point.get("status", "pending") not in STATUSES:
+                problem = f"points[{index}] has status {point.get('status')!r}"
+            elif not isinstance(point.get("artifacts", {}), dict):
+                problem = f"points[{index}].artifacts is not an object"
+            if problem:
+                break
+    if problem:
+        raise UserError(f"{path} is not a gce sweep state file: {problem}. {fix}")
+    return state
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -427,14 +477,14 @@ class Sweep:
         previous: dict[str, Any] = {}
         created = _now()
         if self.state_path.is_file():
-            stored = json.loads(self.state_path.read_text(encoding="utf-8"))
+            stored = read_state(self.state_path)
             if stored.get("grid") != self._grid():
                 raise UserError(
                     f"sweep '{self.name}' in {self.directory} was started with a different "
                     f"grid ({json.dumps(stored.get('grid'))}). Pick another --name, or delete "
                     "that folder to start over."
                 )
-            previous = {p["name"]: p for p in stored.get("points", [])}
+            previous = {p.get("name"): p for p in stored["points"]}
             created = stored.get("created", created)
         points = []
         for point in self.points:
@@ -450,6 +500,10 @@ class Sweep:
                 "finished": None,
                 "wall_s": None,
                 "artifacts": {},
+                "attempts": 0,
+                "resumed": False,
+                "launcher": None,
+                "job_id": None,
             }
             old = previous.get(point.name, {})
             entry.update({k: old[k] for k in _CARRIED if k in old})
@@ -470,7 +524,7 @@ class Sweep:
         parts += [f"{k}={','.join(v)}" for k, v in self.axes.items()]
         if self.seeds:
             parts += ["--seeds", ",".join(map(str, self.seeds))]
-        return " ".join(parts)
+        return shlex.join([*parts, "--name", self.name])
 
     def entry(self, point: GridPoint) -> dict[str, Any]:
         """Return the point's mutable record in :attr:`state`."""
@@ -527,15 +581,42 @@ class Sweep:
         found = self.artifacts(point)
         return found is not None and self.final_stage in found
 
+    def holder(self, point: GridPoint) -> tuple[str, Holder] | None:
+        """A live process holding the lock of one of the point's artifacts, or None.
+
+        Returns:
+            ``(stage, holder)`` of the first locked stage whose artifact is not stored yet.
+        """
+        try:
+            pipeline = self._pipeline(point)
+            for stage in self.loaded[point.name].recipe.stages:
+                digest = pipeline.artifact_hash(stage)
+                if pipeline.store.get(stage, digest) is not None:
+                    continue
+                found = artifact_lock(pipeline.store.root, stage, digest).live_holder()
+                if found is not None:
+                    return stage, found
+        except DataError:
+            return None
+        return None
+
     # ------------------------------------------------------------------ running
     def run(self, jobs: int = 1, launcher: Launcher | None = None, poll_s: float = 0.2) -> int:
-        """Run every point that is not done, ``jobs`` at a time; return the number that failed.
+        """Run every point that is not done, ``jobs`` at a time; return how many did not finish.
 
         Args:
             jobs: Points running at once.
             launcher: Starts one point (default :func:`launch_subprocess`: a ``gce fit``
-                process).
+                process). A launcher with a ``launch_many(requests)`` method gets the points
+                that can start together in one call (a SLURM job array).
             poll_s: Seconds between checks of the running points.
+
+        Returns:
+            The number of points that failed or were interrupted (0: all done).
+
+        Raises:
+            Interrupted: SIGINT / SIGTERM arrived; the running points were stopped and are
+                recorded as ``interrupted`` (rerunning resumes them).
         """
         if jobs < 1:
             raise UserError(f"--jobs {jobs}: run at least one point at a time (--jobs 1).")
@@ -547,10 +628,16 @@ class Sweep:
                 self.log(
                     f"[sweep] {point.name}: done, skipped ({self.final_stage} artifact exists)"
                 )
-            else:
-                if entry["status"] in ("done", "running"):  # artifact deleted, or a crashed sweep
-                    entry.update(status="pending", artifacts=self.artifacts(point) or {})
-                pending.append(point)
+                continue
+            if entry["status"] == "running":  # the sweep that ran it died without a word
+                entry.update(
+                    status="interrupted",
+                    error="the sweep that ran this point stopped before it ended",
+                )
+            elif entry["status"] == "done":  # its artifact was deleted since
+                entry.update(status="pending")
+            entry["artifacts"] = self.artifacts(point) or {}
+            pending.append(point)
         self.save()
         if pending:
             self.log(
@@ -561,29 +648,148 @@ class Sweep:
         launcher = launcher or launch_subprocess
         running: dict[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]] = {}
         env = {**os.environ, GROUP_ENV: self.name}
+        waiting_told: set[tuple[str, str]] = set()
         try:
-            while pending or running:
-                for point, (handle, start, _) in list(running.items()):
-                    code = handle.poll()
-                    if code is not None:
-                        del running[point]
-                        self._finish(point, code, time.monotonic() - start)
-                while pending and len(running) < jobs:
-                    point = self._next(pending, running)
-                    if point is None:
-                        break
-                    pending.remove(point)
-                    running[point] = self._launch(point, launcher, env)
-                if running:
-                    time.sleep(poll_s)
-        except KeyboardInterrupt:
-            for point, (handle, _, _) in running.items():
-                handle.terminate()
-                self.entry(point).update(status="pending", error="interrupted")
-            self.save()
+            with stop_on_signals():
+                while pending or running:
+                    for point, (handle, start, _) in list(running.items()):
+                        code = handle.poll()
+                        if code is not None:
+                            del running[point]
+                            self._finish(point, code, time.monotonic() - start)
+                    ready = self._ready(pending, running, jobs, waiting_told)
+                    if ready:
+                        self._launch(ready, launcher, env, running)
+                    if pending or running:
+                        time.sleep(poll_s)
+        except (Interrupted, KeyboardInterrupt) as stop:
+            self._stop(running, stop)
             raise
-        failed = [e for e in self.state["points"] if e["status"] == "failed"]
-        return len(failed)
+        return sum(1 for e in self.state["points"] if e["status"] in ("failed", "interrupted"))
+
+    def _ready(
+        self,
+        pending: list[GridPoint],
+        running: Mapping[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]],
+        jobs: int,
+        told: set[tuple[str, str]],
+    ) -> list[GridPoint]:
+        """Take from ``pending`` the points that can start now (done ones are recorded)."""
+        ready: list[GridPoint] = []
+        busy: set[tuple[str, str]] = set()
+        for _, _, needs in running.values():
+            if needs is None:  # unknown needs (data not there yet): it runs alone
+                return ready
+            busy |= needs
+        for point in list(pending):
+            if len(running) + len(ready) >= jobs:
+                break
+            needs = self.upstream(point)
+            if needs is None:
+                if not running and not ready:
+                    pending.remove(point)
+                    ready.append(point)
+                    break
+                continue
+            store = self._pipeline(point).store
+            if {(s, d) for s, d in needs & busy if store.get(s, d) is None}:
+                continue
+            locked = self.holder(point)
+            if locked is not None:
+                stage, holder = locked
+                if (point.name, holder.token) not in told:
+                    told.add((point.name, holder.token))
+                    self.log(
+                        f"[sweep] {point.name}: not started: its {stage} artifact is being "
+                        f"trained by another process ({holder.describe()}; an earlier sweep's "
+                        "point, a gce fit or a job); waiting for it"
+                    )
+                continue
+            pending.remove(point)
+            if self.is_done(point):  # the process we waited for finished it
+                self.entry(point).update(
+                    status="done", artifacts=self.artifacts(point) or {}, error=None
+                )
+                self.log(f"[sweep] {point.name}: done by the process it waited for; reused")
+                self.save()
+                continue
+            ready.append(point)
+            busy |= needs
+        return ready
+
+    def fit_arguments(self, point: GridPoint) -> list[str]:
+        """The ``gce fit`` arguments of a point: overrides, and ``--resume`` on a rerun.
+
+        A point that started before and did not finish (interrupted, failed) continues from
+        its last epoch-boundary checkpoint; without one, ``gce fit --resume`` starts afresh.
+        """
+        arguments = self.overrides(point)
+        if self.entry(point)["status"] in ("interrupted", "failed"):
+            arguments.append("--resume")
+        return arguments
+
+    def _launch(
+        self,
+        points: Sequence[GridPoint],
+        launcher: Launcher,
+        env: Mapping[str, str],
+        running: dict[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]],
+    ) -> None:
+        requests = []
+        for point in points:
+            log_path = self.log_path(point)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            point_env = {**env, RUN_NAME_ENV: point.name}
+            requests.append((self.recipe, self.fit_arguments(point), log_path, point_env))
+        many = getattr(launcher, "launch_many", None)
+        if many is not None:
+            handles = list(many(requests))
+        else:
+            handles = [launcher(*request) for request in requests]
+        kind = getattr(launcher, "name", "local")
+        for point, handle, request in zip(points, handles, requests, strict=True):
+            entry = self.entry(point)
+            resumed = "--resume" in request[1]
+            entry.update(
+                status="running",
+                started=_now(),
+                finished=None,
+                returncode=None,
+                error=None,
+                attempts=int(entry.get("attempts") or 0) + 1,
+                resumed=resumed,
+                launcher=kind,
+                job_id=getattr(handle, "job_id", None),
+            )
+            running[point] = (handle, time.monotonic(), self.upstream(point))
+            how = "resuming" if resumed else "running"
+            job = f" (job {entry['job_id']})" if entry["job_id"] else ""
+            self.log(f"[sweep] {point.name}: {how}{job}, log {request[2]}")
+        self.save()
+
+    def _stop(
+        self,
+        running: Mapping[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]],
+        stop: BaseException,
+    ) -> None:
+        """Stop every running point and record it as interrupted."""
+        name = stop.signal_name if isinstance(stop, Interrupted) else "SIGINT"
+        if running:
+            self.log(f"[sweep] {name}: stopping {len(running)} running point(s)")
+        for handle, _, _ in running.values():  # signal them all first, then wait for each
+            with contextlib.suppress(Exception):
+                getattr(handle, "signal", lambda: None)()
+        for point, (handle, start, _) in running.items():
+            with contextlib.suppress(Exception):
+                handle.terminate()
+            self.entry(point).update(
+                status="interrupted",
+                finished=_now(),
+                wall_s=round(time.monotonic() - start, 2),
+                returncode=handle.poll(),
+                error=f"interrupted by {name} (the sweep was stopped)",
+            )
+        self.save()
 
     def _log_upstream(self, pending: Sequence[GridPoint]) -> None:
         """Say how many upstream artifacts the pending points share (each is trained once)."""
@@ -605,49 +811,13 @@ class Sweep:
                 f"shared by {len(pending)} point(s)"
             )
 
-    def _next(
-        self,
-        pending: list[GridPoint],
-        running: Mapping[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]],
-    ) -> GridPoint | None:
-        """The first pending point that does not wait on an upstream artifact being trained."""
-        busy: set[tuple[str, str]] = set()
-        for _, _, needs in running.values():
-            if needs is None:  # unknown needs (data not there yet): it runs alone
-                return None
-            busy |= needs
-        for point in pending:
-            needs = self.upstream(point)
-            if needs is None:
-                if not running:
-                    return point
-                continue
-            store = self._pipeline(point).store
-            waiting = {(s, d) for s, d in needs & busy if store.get(s, d) is None}
-            if not waiting:
-                return point
-        return None
-
-    def _launch(
-        self, point: GridPoint, launcher: Launcher, env: Mapping[str, str]
-    ) -> tuple[Handle, float, set[tuple[str, str]] | None]:
-        log_path = self.log_path(point)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        needs = self.upstream(point)
-        handle = launcher(self.recipe, self.overrides(point), log_path, env)
-        self.entry(point).update(
-            status="running", started=_now(), finished=None, returncode=None, error=None
-        )
-        self.save()
-        self.log(f"[sweep] {point.name}: running, log {log_path}")
-        return handle, time.monotonic(), needs
-
     def _finish(self, point: GridPoint, code: int, seconds: float) -> None:
         entry = self.entry(point)
         found = self.artifacts(point) or {}
         done = code == 0 and self.final_stage in found
+        interrupted = not done and code in INTERRUPTED_CODES
         entry.update(
-            status="done" if done else "failed",
+            status="done" if done else "interrupted" if interrupted else "failed",
             returncode=code,
             finished=_now(),
             wall_s=round(seconds, 2),
@@ -660,8 +830,9 @@ class Sweep:
                 tail = f"exited 0 but wrote no {self.final_stage} artifact\n{tail}"
             entry["error"] = tail
             last = tail.splitlines()[-1] if tail else ""
+            what = "INTERRUPTED (rerun resumes it)" if interrupted else "FAILED"
             self.log(
-                f"[sweep] {point.name}: FAILED (exit {code}) after {seconds:.1f} s: {last} "
+                f"[sweep] {point.name}: {what} (exit {code}) after {seconds:.1f} s: {last} "
                 f"(full log: {self.log_path(point)})"
             )
         else:

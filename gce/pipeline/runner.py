@@ -31,6 +31,7 @@ import dataclasses
 import datetime as dt
 import importlib
 import json
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -39,6 +40,7 @@ from typing import Any, ClassVar
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
+from gce.pipeline import naming
 from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.store import Artifact, ArtifactStore, artifact_hash, fingerprint_data
 from gce.tasks.interrupt import Interrupted
@@ -152,9 +154,16 @@ LAST_CHECKPOINT = Path("checkpoints") / "last.ckpt"
 """A run directory's epoch-boundary checkpoint (see :func:`gce.tasks.trainer.build_trainer`)."""
 
 
+RUN_NAME_ENV = "GCE_RUN_NAME"
+"""Set by ``gce sweep`` to the point's name, which carries the grid's own value labels."""
+
+
 def run_name(loaded: LoadedRecipe) -> str:
-    """Return a readable run name: the recipe name and its overrides."""
-    return " ".join([loaded.recipe.name, *loaded.overrides])
+    """Return a short readable run name: ``GCE_RUN_NAME``, else recipe name + labelled overrides.
+
+    A whole-node override shows as its component name (:func:`gce.pipeline.naming.run_name`).
+    """
+    return os.environ.get(RUN_NAME_ENV) or naming.run_name(loaded.recipe.name, loaded.overrides)
 
 
 class Pipeline:

@@ -77,7 +77,7 @@ def test_expand_grid_is_the_product_times_seeds() -> None:
 
 
 def test_point_names_are_file_safe_and_bounded() -> None:
-    assert point_name(["trainer.devices=[0,1]"]) == "trainer.devices=_0_1_"
+    assert point_name(["trainer.devices=[0,1]"]) == "trainer.devices=0_1"
     long = point_name([f"k{i}=value{i}" for i in range(40)])
     assert len(long) <= 100 and long != point_name([f"k{i}=value{i}" for i in range(41)])
     assert parse_seeds("0,1,2") == [0, 1, 2] and parse_seeds(None) == []
@@ -98,9 +98,9 @@ def stage_runs(recipe: Path) -> list[str]:
 
 
 def fit_in_process(recipe: Path, overrides: Sequence[str], log_path: Path) -> int:
-    with log_path.open("w") as log:
+    with log_path.open("a") as log:
         try:
-            loaded = load_recipe(recipe, list(overrides))
+            loaded = load_recipe(recipe, [o for o in overrides if not o.startswith("--")])
             pipeline.Pipeline(loaded, log=lambda line: log.write(line + "\n")).run()
         except Exception:
             log.write(traceback.format_exc())
@@ -264,7 +264,7 @@ def test_real_sweep_runs_points_as_processes_resumes_and_compares(
 
     monkeypatch.setattr(sweep_module, "launch_subprocess", record)
     assert sweep_command.run(parser.parse_args([*argv, "--name", "real"])) == 1
-    assert relaunched == [("pose.epochs=1", f"data.root={missing}")]
+    assert relaunched == [("pose.epochs=1", f"data.root={missing}", "--resume")]
 
     capsys.readouterr()
     compare_parser = argparse.ArgumentParser()
