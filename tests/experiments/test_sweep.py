@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import threading
+import time
 import traceback
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -24,9 +27,12 @@ from gce.experiments.sweep import (
     parse_grid,
     parse_seeds,
     point_name,
+    split_label,
     split_values,
 )
 from gce.pipeline import runner as pipeline
+from gce.pipeline.lock import artifact_lock
+from helpers import fake_stages
 
 
 def test_split_values_respects_brackets_quotes_and_escapes() -> None:
@@ -274,3 +280,109 @@ def test_real_sweep_runs_points_as_processes_resumes_and_compares(
     markdown = (out / "compare.md").read_text()
     assert "protocol housecat6d | IoU legacy" in markdown and "10deg5cm" in markdown
     assert "| **mean** |" in markdown
+
+
+# ----------------------------------------------------------------------------- names, labels
+def test_labelled_and_node_values_give_short_point_and_run_names() -> None:
+    _, axes = parse_grid(["pose.fusion=key:{name: gce_key},value:{name: gce_value}"])
+    assert axes == {"pose.fusion": ["key:{name: gce_key}", "value:{name: gce_value}"]}
+    points = expand_grid(axes)
+    assert [p.name for p in points] == ["pose.fusion=key", "pose.fusion=value"]
+    assert points[0].overrides == ("pose.fusion={name: gce_key}",)  # the label is not passed
+    # unlabelled whole nodes show as their component name; a hash only where two collide
+    nodes = expand_grid({"pose.fusion": ["{name: gce_key}", "{name: none, feature_dim: 8}"]})
+    assert nodes[0].name == "pose.fusion=gce_key"
+    assert nodes[1].name.startswith("pose.fusion=none-") and len(nodes[1].name) < 30
+    same = expand_grid({"data.root": ["/a/x/data", "/b/x/data"]})
+    assert same[0].name != same[1].name and all(len(p.name) < 40 for p in same)
+    # not labels: YAML mappings, quoted values, times
+    assert split_label("{a: 1}") == (None, "{a: 1}")
+    assert split_label("'a:b'") == (None, "'a:b'") and split_label("12:30") == (None, "12:30")
+    with pytest.raises(RecipeError, match="label 'k' is given to two values"):
+        expand_grid({"pose.fusion": ["k:{name: a}", "k:{name: b}"]})
+    long_node = "{name: gce_value, " + ", ".join(f"p{i}: {i}" for i in range(200)) + "}"
+    name = pipeline.run_name(load_recipe_stub("housecat", [f"pose.fusion={long_node}", "seed=1"]))
+    assert name.startswith("housecat pose.fusion=gce_value-") and name.endswith("seed=1")
+    assert len(name) <= 100
+
+
+def load_recipe_stub(recipe_name: str, overrides: list[str]):
+    class Recipe:
+        name = recipe_name
+
+    class Loaded:
+        recipe = Recipe()
+
+    Loaded.overrides = overrides
+    return Loaded()
+
+
+# ----------------------------------------------------------------------------- resume, locks
+def test_interrupted_point_is_rerun_with_resume_and_continues(fake_recipe: Path) -> None:
+    lines: list[str] = []
+    sweep = Sweep(fake_recipe, ["pose.epochs=1,2"], name="resume", log=lines.append)
+    fake_stages.DATA["interrupt"] = {2}  # the epochs=2 point is "preempted" once
+    calls: list[tuple[str, ...]] = []
+
+    def launch(recipe: Path, arguments: Sequence[str], log_path: Path, env: Mapping[str, str]):
+        calls.append(tuple(arguments))
+        return ThreadHandle(lambda: fit_cli(recipe, arguments, log_path))
+
+    assert sweep.run(jobs=1, launcher=launch, poll_s=0) == 1
+    state = json.loads(sweep.state_path.read_text())
+    assert [p["status"] for p in state["points"]] == ["done", "interrupted"]
+    assert state["points"][1]["returncode"] == 143 and state["points"][1]["attempts"] == 1
+
+    calls.clear()
+    again = Sweep(fake_recipe, ["pose.epochs=1,2"], name="resume", log=lines.append)
+    assert again.run(jobs=1, launcher=launch, poll_s=0) == 0
+    assert calls == [("pose.epochs=2", "--resume")]
+    assert stage_runs(fake_recipe)[-1] == "pose-resumed"  # continued from its last.ckpt
+    state = json.loads(again.state_path.read_text())
+    point = state["points"][1]
+    assert point["status"] == "done" and point["attempts"] == 2 and point["resumed"]
+    log = Path(point["log"]).read_text()
+    assert log.count("=== attempt started") == 2 and "interrupted by SIGTERM" in log
+
+
+def fit_cli(recipe: Path, arguments: Sequence[str], log_path: Path) -> int:
+    """``gce fit`` in-process (a thread: no signal handlers), output into the point's log."""
+    import contextlib
+
+    from gce import cli
+
+    with log_path.open("a") as log, contextlib.redirect_stderr(log):
+        log.write("=== attempt started\n")
+        return cli.main(["fit", str(recipe), *arguments])
+
+
+def test_point_locked_by_a_live_process_is_not_started_beside_it(fake_recipe: Path) -> None:
+    lines: list[str] = []
+    sweep = Sweep(fake_recipe, ["pose.epochs=1,2"], name="orphan", log=lines.append)
+    first = sweep.points[0]
+    pipe = sweep._pipeline(first)
+    digest = pipe.artifact_hash("shape_stage1")
+    orphan = artifact_lock(pipe.store.root, "shape_stage1", digest)
+    orphan.acquire()  # an orphan of an earlier sweep is training the shared stage
+    launched: list[tuple[str, ...]] = []
+
+    def launch(recipe: Path, arguments: Sequence[str], log_path: Path, env: Mapping[str, str]):
+        launched.append(tuple(arguments))
+        return ThreadHandle(lambda: fit_in_process(recipe, arguments, log_path))
+
+    def orphan_finishes() -> None:
+        while not any("not started" in line for line in lines):
+            time.sleep(0.01)
+        assert launched == []  # both points wait for the orphan
+        with pipe.store.write("shape_stage1", digest, {"by": "orphan"}) as tmp:
+            (tmp / "out.json").write_text("{}")
+        orphan.release()
+
+    helper = threading.Thread(target=orphan_finishes)
+    helper.start()
+    assert sweep.run(jobs=2, launcher=launch, poll_s=0.01) == 0
+    helper.join()
+    waiting = [line for line in lines if "not started" in line]
+    assert len(waiting) == 2 and f"pid {os.getpid()}" in waiting[0]
+    assert sorted(launched) == [("pose.epochs=1",), ("pose.epochs=2",)]
+    assert stage_runs(fake_recipe) == ["pose", "pose"]  # shape_stage1 came from the orphan

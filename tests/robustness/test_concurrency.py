@@ -68,3 +68,66 @@ def test_fit_no_wait_exits_2_naming_the_holder(
     assert stage_runs(runs_log) == []
     assert cli.main(["fit", str(recipe), "--no-wait"]) == 0  # released: it trains
     assert stage_runs(runs_log) == ["shape_stage1", "pose"]
+
+
+def _gone(pid: int) -> bool:
+    """The process no longer runs (a zombie waiting for a reaper counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].startswith(("Z", "X"))
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux /proc and prctl")
+def test_sweep_child_dies_when_the_sweep_is_killed(tmp_path: Path) -> None:
+    """SIGKILL of the sweep process: its gce fit child gets SIGTERM (PR_SET_PDEATHSIG)."""
+    import signal
+    import subprocess
+    import sys
+
+    script = (
+        "import os, sys, time\n"
+        "from pathlib import Path\n"
+        "from gce.experiments.launch import ProcessHandle\n"
+        "child = ProcessHandle([sys.executable, '-c', 'import time; time.sleep(120)'],"
+        f" Path({str(tmp_path / 'p.log')!r}), os.environ)\n"
+        "print(child.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    sweep = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(sweep.stdout.readline())
+    assert not _gone(child)
+    sweep.send_signal(signal.SIGKILL)
+    sweep.wait()
+    wait_until(lambda: _gone(child))
+
+
+def test_sigterm_stops_the_sweep_its_children_and_records_them(
+    fake_stage_recipe, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import signal
+    import sys
+
+    from gce.experiments import sweep as sweep_module
+    from gce.experiments.launch import ProcessHandle
+
+    recipe = fake_stage_recipe[0]
+    children: list[ProcessHandle] = []
+
+    def launch(recipe, arguments, log_path, env):
+        command = [sys.executable, "-c", "import time; time.sleep(120)"]
+        children.append(ProcessHandle(command, log_path, env))
+        threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        return children[-1]
+
+    monkeypatch.setattr(sweep_module, "launch_subprocess", launch)
+    argv = ["sweep", str(recipe), "pose.epochs=1,2", "--name", "stopped", "--jobs", "2"]
+    assert cli.main(argv) == 143
+    assert "interrupted by SIGTERM" in capsys.readouterr().err
+    # the second point waits for the shared shape_stage1 the first one is training
+    assert len(children) == 1 and children[0].poll() is not None
+    state_path = recipe.parent / "runs" / "sweeps" / "stopped" / "sweep.json"
+    state = json.loads(state_path.read_text())
+    assert [p["status"] for p in state["points"]] == ["interrupted", "pending"]
+    assert "interrupted by SIGTERM" in state["points"][0]["error"]
