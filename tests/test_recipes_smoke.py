@@ -107,7 +107,15 @@ def test_every_shipped_recipe_is_smoke_run_here() -> None:
     shipped = {p.relative_to(ROOT).as_posix() for p in ROOT.rglob("*.yaml")}
     recipes = {f"{name}.yaml" for name in ("housecat", "agpose_housecat", "real275", "synthcat")}
     presets = {f"trainer/{name}.yaml" for name in ("cpu", *GPU_PRESETS, "ddp_sim")}
-    assert shipped == recipes | presets  # a new recipe needs its smoke test here
+    launchers = {"launcher/slurm.yaml"}  # test_shipped_launcher_preset_loads
+    assert shipped == recipes | presets | launchers  # a new recipe needs its smoke test here
+
+
+def test_shipped_launcher_preset_loads() -> None:
+    from gce.experiments.slurm import SlurmConfig, load_preset
+
+    preset = load_preset(ROOT / "launcher" / "slurm.yaml")
+    assert preset == SlurmConfig()  # the file documents the defaults, value for value
 
 
 def _fit(recipe: Path, runs: Path, overrides: list[str]) -> dict[str, Path]:

@@ -2,8 +2,11 @@
 
 wandb runs offline unless the recipe's ``tracking.mode`` or the ``WANDB_MODE`` environment
 variable says otherwise (``WANDB_MODE`` wins, so CI's ``WANDB_MODE=disabled`` always holds).
-The run name is the recipe name with its overrides; ``group`` is the recipe run (or the sweep,
-via ``GCE_WANDB_GROUP``); ``job_type`` is the stage; the full resolved recipe is the config.
+The run name is the recipe name with its overrides' short labels (a whole component node shows
+as its ``name``; :func:`gce.pipeline.runner.run_name`), or a sweep point's name; ``group`` is
+the recipe run (or the sweep, via ``GCE_WANDB_GROUP``); ``job_type`` is the stage; the full
+resolved recipe is the config. Offline runs land in ``<run dir>/wandb/`` (docs/experiments.md
+says how to sync them).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ def make_loggers(loaded: LoadedRecipe, stage: str, run_dir: Path, run_name: str)
         loaded: The validated recipe.
         stage: Stage name (wandb ``job_type``).
         run_dir: The run directory; ``metrics.csv`` is written there.
-        run_name: Run name (recipe + overrides).
+        run_name: Run name (recipe + labelled overrides, or the sweep point's name).
     """
     loggers: list[Logger] = [CSVLogger(save_dir=str(run_dir), name="", version="")]
     tracking = loaded.recipe.tracking

@@ -8,7 +8,11 @@ import pytest
 
 from gce.config.recipe import load_recipe
 
-RECIPES = sorted((Path(__file__).parents[2] / "recipes").rglob("*.yaml"))
+RECIPES = sorted(
+    p
+    for p in (Path(__file__).parents[2] / "recipes").rglob("*.yaml")
+    if p.parent.name != "launcher"  # sweep launcher presets, not recipes (test_recipes_smoke)
+)
 
 
 def test_recipes_are_shipped() -> None:
