@@ -70,7 +70,7 @@ from gce.experiments.launch import (
 from gce.pipeline import naming
 from gce.pipeline.lock import Holder, artifact_lock
 from gce.pipeline.runner import RUN_NAME_ENV
-from gce.tasks.interrupt import Interrupted, stop_on_signals
+from gce.tasks.interrupt import Interrupted, deferred, stop_on_signals
 
 SWEEP_FILE = "sweep.json"
 LOGS_DIR = "logs"
@@ -655,14 +655,16 @@ class Sweep:
                     for point, (handle, start, _) in list(running.items()):
                         code = handle.poll()
                         if code is not None:
-                            del running[point]
-                            self._finish(point, code, time.monotonic() - start)
+                            with deferred():  # a signal waits until the state is recorded
+                                del running[point]
+                                self._finish(point, code, time.monotonic() - start)
                     ready = self._ready(pending, running, jobs, waiting_told)
                     if ready:
-                        self._launch(ready, launcher, env, running)
+                        with deferred():  # every started point is in `running` to be stopped
+                            self._launch(ready, launcher, env, running)
                     if pending or running:
                         time.sleep(poll_s)
-        except (Interrupted, KeyboardInterrupt) as stop:
+        except BaseException as stop:  # a signal, or an error of the sweep itself
             self._stop(running, stop)
             raise
         return sum(1 for e in self.state["points"] if e["status"] in ("failed", "interrupted"))
@@ -741,31 +743,45 @@ class Sweep:
             log_path.parent.mkdir(parents=True, exist_ok=True)
             point_env = {**env, RUN_NAME_ENV: point.name}
             requests.append((self.recipe, self.fit_arguments(point), log_path, point_env))
-        many = getattr(launcher, "launch_many", None)
-        if many is not None:
-            handles = list(many(requests))
-        else:
-            handles = [launcher(*request) for request in requests]
         kind = getattr(launcher, "name", "local")
-        for point, handle, request in zip(points, handles, requests, strict=True):
-            entry = self.entry(point)
-            resumed = "--resume" in request[1]
-            entry.update(
-                status="running",
-                started=_now(),
-                finished=None,
-                returncode=None,
-                error=None,
-                attempts=int(entry.get("attempts") or 0) + 1,
-                resumed=resumed,
-                launcher=kind,
-                job_id=getattr(handle, "job_id", None),
-            )
-            running[point] = (handle, time.monotonic(), self.upstream(point))
-            how = "resuming" if resumed else "running"
-            job = f" (job {entry['job_id']})" if entry["job_id"] else ""
-            self.log(f"[sweep] {point.name}: {how}{job}, log {request[2]}")
-        self.save()
+        many = getattr(launcher, "launch_many", None)
+        try:
+            if many is not None:
+                handles = list(many(requests))
+                for point, handle, request in zip(points, handles, requests, strict=True):
+                    self._started(point, handle, request, kind, running)
+            else:
+                for point, request in zip(points, requests, strict=True):
+                    self._started(point, launcher(*request), request, kind, running)
+        finally:
+            self.save()
+
+    def _started(
+        self,
+        point: GridPoint,
+        handle: Handle,
+        request: tuple[Path, list[str], Path, Mapping[str, str]],
+        kind: str,
+        running: dict[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]],
+    ) -> None:
+        """Record a launched point as running."""
+        entry = self.entry(point)
+        resumed = "--resume" in request[1]
+        entry.update(
+            status="running",
+            started=_now(),
+            finished=None,
+            returncode=None,
+            error=None,
+            attempts=int(entry.get("attempts") or 0) + 1,
+            resumed=resumed,
+            launcher=kind,
+            job_id=getattr(handle, "job_id", None),
+        )
+        running[point] = (handle, time.monotonic(), self.upstream(point))
+        how = "resuming" if resumed else "running"
+        job = f" (job {entry['job_id']})" if entry["job_id"] else ""
+        self.log(f"[sweep] {point.name}: {how}{job}, log {request[2]}")
 
     def _stop(
         self,
@@ -773,7 +789,12 @@ class Sweep:
         stop: BaseException,
     ) -> None:
         """Stop every running point and record it as interrupted."""
-        name = stop.signal_name if isinstance(stop, Interrupted) else "SIGINT"
+        if isinstance(stop, Interrupted):
+            name = stop.signal_name
+        elif isinstance(stop, KeyboardInterrupt):
+            name = "SIGINT"
+        else:
+            name = f"an error of the sweep ({type(stop).__name__}: {stop})"
         if running:
             self.log(f"[sweep] {name}: stopping {len(running)} running point(s)")
         for handle, _, _ in running.values():  # signal them all first, then wait for each
