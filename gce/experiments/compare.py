@@ -31,6 +31,7 @@ import yaml
 
 from gce.errors import UserError
 from gce.experiments.sweep import read_state
+from gce.pipeline import naming
 from gce.registry import nearest
 
 RECORD = "artifact.json"
@@ -281,15 +282,28 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(finite.mean()), std
 
 
-def _label(key: tuple[str, tuple[tuple[str, str], ...]], keys: list[Any]) -> str:
+def _label(
+    key: tuple[str, tuple[tuple[str, str], ...]], keys: list[Any], short: bool = True
+) -> str:
+    """The overrides that tell this group from the others (short value labels if ``short``)."""
     recipes = {k[0] for k in keys}
     counts: dict[tuple[str, str], int] = {}
     for _, overrides in keys:
         for item in overrides:
             counts[item] = counts.get(item, 0) + 1
     varying = [f"{k}={v}" for k, v in key[1] if counts[(k, v)] < len(keys)]
+    if short:  # a whole component node shows as its name (gce.pipeline.naming)
+        varying = [naming.override_label(item) for item in varying]
     parts = ([Path(key[0]).stem] if len(recipes) > 1 else []) + varying
     return " ".join(parts) or Path(key[0]).stem or "run"
+
+
+def _labels(keys: list[Any]) -> list[str]:
+    """One label per group: short ones, or the full overrides where short ones would collide."""
+    short = [_label(key, keys) for key in keys]
+    if len(set(short)) == len(short):
+        return short
+    return [_label(key, keys, short=False) for key in keys]
 
 
 def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) -> Comparison:
@@ -329,6 +343,7 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
     for run in runs:
         grouped.setdefault(run.group_key(), []).append(run)
     keys = list(grouped)
+    labels = dict(zip(keys, _labels(keys), strict=True))
     groups = []
     for key, members in grouped.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0))
@@ -337,7 +352,7 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
             for row in (*first.classes, MEAN)
             for metric in chosen
         }
-        groups.append(GroupStats(_label(key, keys), tuple(members), stats))
+        groups.append(GroupStats(labels[key], tuple(members), stats))
     return Comparison(first.protocol, first.iou, first.classes, tuple(chosen), tuple(groups))
 
 

@@ -199,3 +199,17 @@ def test_sweep_point_reusing_another_sweeps_artifact_is_labelled_by_its_own_grid
     assert sorted(r.seed for r in runs) == [0, 1]
     (group,) = compare(runs).groups  # one configuration, two seeds
     assert group.seeds == [0, 1]
+
+
+def test_whole_node_overrides_are_labelled_by_component_name(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    write_run(root, "n0", ["pose.fusion={name: gce_key, feature_dim: 128}"], 10)
+    write_run(root, "n1", ["pose.fusion={name: none, feature_dim: 128}"], 20)
+    labels = [g.label for g in compare(find_runs([root])).groups]
+    assert [label.split("-")[0] for label in labels] == ["pose.fusion=gce_key", "pose.fusion=none"]
+    assert all(len(label) < 40 for label in labels)
+    # labels that would read the same fall back to the full overrides
+    write_run(root, "n2", ["x=a b"], 30)
+    write_run(root, "n3", ["x=a_b"], 40)
+    labels = [g.label for g in compare(find_runs([root])).groups]
+    assert "x=a b" in labels and "x=a_b" in labels
