@@ -85,6 +85,7 @@ def fake_stage_recipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_regi
     monkeypatch.setitem(fake_stages.DATA, "root", data)
     monkeypatch.setitem(fake_stages.DATA, "fail", set())
     monkeypatch.setitem(fake_stages.DATA, "interrupt", set())
+    monkeypatch.setitem(fake_stages.DATA, "block", set())
     recipe = tmp_path / "fake.yaml"
     recipe.write_text(
         f"stages: [shape_stage1, pose]\npaths: {{runs: {tmp_path / 'runs'}}}\n"

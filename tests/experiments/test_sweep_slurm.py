@@ -90,3 +90,41 @@ def test_preempted_job_requeues_itself_with_resume(tmp_path: Path) -> None:
     again = job.checkpoint()
     assert again.function.command == ("gce", "fit", "r.yaml", "x=1", "--resume")
     assert again.function.checkpoint().function.command.count("--resume") == 1
+
+
+def test_preempted_local_submitit_job_requeues_and_resumes(
+    fake_stage_recipe, preset: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """submitit's preemption signal (SIGUSR2) to a running point: the job requeues itself, the
+    stopped gce fit keeps its checkpoint, and the requeued job finishes it with --resume."""
+    import os
+    import signal
+    import time
+
+    recipe, data, runs_log = fake_stage_recipe
+    monkeypatch.setenv("FAKE_STAGES_DATA", str(data))
+    monkeypatch.setenv("FAKE_STAGES_BLOCK", "3")
+    launcher = slurm.SubmititLauncher(
+        slurm.load_preset(preset),
+        recipe.parent / "submitit",
+        "preempt",
+        [sys.executable, str(FAKE_FIT)],
+    )
+    log = recipe.parent / "point.log"
+    handle = launcher(recipe, ["pose.epochs=3"], log, {})
+    blocked = data.parent / "blocked"
+    deadline = time.monotonic() + 120
+    while not blocked.exists():
+        assert handle.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.2)
+    # what SLURM does ahead of a preemption or the time limit: SIGUSR2 to the job's task (the
+    # process running FitJob, parent of the gce fit it started)
+    os.kill(int(blocked.read_text()), signal.SIGUSR2)
+    while (code := handle.poll()) is None:
+        assert time.monotonic() < deadline, log.read_text()
+        time.sleep(0.2)
+    text = log.read_text()
+    assert code == 0, text
+    assert runs_log.read_text().split()[-1] == "pose-resumed"
+    assert text.count("=== attempt started") == 2
+    assert text.split("=== attempt started")[2].splitlines()[1].endswith("pose.epochs=3 --resume")

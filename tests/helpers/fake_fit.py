@@ -3,8 +3,8 @@
 Stands in for ``python -m gce fit`` where a test launches real processes (a sweep through
 submitit's local executor): the fake plugins and stages of :mod:`helpers.fake_stages` are
 installed as the ``fake_stage_recipe`` fixture does, from ``FAKE_STAGES_DATA`` (the data
-folder) and ``FAKE_STAGES_INTERRUPT`` (comma-separated ``pose.epochs`` values that get
-"preempted" once).
+folder), ``FAKE_STAGES_INTERRUPT`` (comma-separated ``pose.epochs`` values that get
+"preempted" once) and ``FAKE_STAGES_BLOCK`` (values that train until a signal stops them).
 """
 
 from __future__ import annotations
@@ -32,8 +32,9 @@ def main(argv: list[str]) -> int:
         "pose": "helpers.fake_stages:FakePose",
     }
     fake_stages.DATA["root"] = Path(os.environ["FAKE_STAGES_DATA"])
-    interrupt = os.environ.get("FAKE_STAGES_INTERRUPT", "")
-    fake_stages.DATA["interrupt"] = {int(v) for v in interrupt.split(",") if v}
+    for key in ("interrupt", "block"):
+        values = os.environ.get(f"FAKE_STAGES_{key.upper()}", "")
+        fake_stages.DATA[key] = {int(v) for v in values.split(",") if v}
     return cli.main(["fit", *argv])
 
 

@@ -8,20 +8,24 @@ failure switch and an interruption switch are module globals the tests set (or, 
 The pose stage writes a ``metrics.json`` as the real one does (every AP equals its
 ``pose.epochs``), so ``gce compare`` reads its artifacts. With ``pose.epochs`` in
 ``DATA["interrupt"]`` it behaves as a preempted run: it writes ``checkpoints/last.ckpt`` and
-raises :class:`~gce.tasks.interrupt.Interrupted` (SIGTERM), unless it is resuming.
+raises :class:`~gce.tasks.interrupt.Interrupted` (SIGTERM), unless it is resuming; with
+``pose.epochs`` in ``DATA["block"]`` it writes the checkpoint, the file ``blocked`` (holding its
+parent's pid) beside the data folder, and then trains until a signal stops it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
+import time
 from pathlib import Path
 from typing import Any
 
 from gce.pipeline.runner import LAST_CHECKPOINT, Stage, StageContext
 from gce.tasks.interrupt import Interrupted
 
-DATA: dict[str, Any] = {"root": None, "fail": set(), "interrupt": set()}
+DATA: dict[str, Any] = {"root": None, "fail": set(), "interrupt": set(), "block": set()}
 METRICS = ("IoU50", "10deg5cm")
 
 
@@ -38,11 +42,14 @@ class _Counting(Stage):
         with log.open("a") as handle:
             handle.write(f"{self.name}{resumed}\n")
         epochs = getattr(self.config(), "epochs", None)
-        if epochs in DATA.get("interrupt", ()) and context.resume_from is None:
+        if context.resume_from is None and epochs in {*DATA["interrupt"], *DATA["block"]}:
             checkpoint = context.run_dir / LAST_CHECKPOINT
             checkpoint.parent.mkdir(parents=True, exist_ok=True)
             checkpoint.write_bytes(b"epoch 1")
-            raise Interrupted(signal.SIGTERM)
+            if epochs in DATA["interrupt"]:
+                raise Interrupted(signal.SIGTERM)
+            (Path(DATA["root"]).parent / "blocked").write_text(str(os.getppid()))
+            time.sleep(120)  # "training" until a signal stops gce fit
         if self.name in DATA["fail"]:
             (context.artifact_dir / "partial.bin").write_bytes(b"half")
             raise RuntimeError("stage failed midway")
