@@ -201,7 +201,8 @@ class FileLock:
         except FileExistsError:
             with contextlib.suppress(FileNotFoundError):
                 if time.time() - breaker.stat().st_mtime > _BREAK_STALE_S:
-                    breaker.unlink()
+                    breaker.unlink()  # its taker died mid-way
+            time.sleep(min(self.poll_s, 0.05))  # another taker is at it: look again shortly
             return
         os.close(descriptor)
         try:

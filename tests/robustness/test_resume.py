@@ -233,11 +233,12 @@ def test_stage_killed_mid_write_leaves_nothing_the_next_run_reuses(tmp_path: Pat
     child.join(60)
     assert child.exitcode == -signal.SIGKILL
     store = tmp_path / "runs" / "artifacts" / "pose"
-    (stale,) = list(store.iterdir())
+    lock, stale = sorted(store.iterdir())  # the dead process's artifact lock stays behind
+    assert lock.name.startswith(".lock-")
     assert stale.name.startswith(".tmp-") and (stale / resume_stage.WEIGHTS_FILE).is_file()
 
     assert main(["fit", str(recipe)]) == 0  # retrains: the half-written directory is not reused
-    (artifact,) = list(store.iterdir())  # and the stale one is gone
+    (artifact,) = list(store.iterdir())  # the stale one is gone, the dead holder's lock too
     assert not artifact.name.startswith(".")
     state = torch.load(artifact / resume_stage.WEIGHTS_FILE, weights_only=True)
     assert set(state) == {"layer.weight", "layer.bias"}
