@@ -1,6 +1,6 @@
 """Compare finished runs: one table of test metrics, per category and mean ± std over seeds.
 
-``gce compare RUNS... | SWEEP_DIR`` (issue 8 §2) reads only files, so its output is the same
+``gce compare RUNS... | SWEEP_DIR`` reads only files, so its output is the same
 whether wandb ran online, offline or not at all. A run is a pose artifact
 (``<store>/pose/<hash>/`` with ``artifact.json`` and the ``metrics.json`` that
 :func:`gce.metrics.tables.write_tables` writes); the arguments may be artifact directories,
@@ -11,8 +11,9 @@ Runs are grouped by recipe and their overrides except the seed keys (``seed`` an
 ``<stage>.seed``, or the sweep's ``--seed-keys``); each group shows the mean and the sample
 standard deviation (n − 1) over its runs of every metric, for each category and for the
 protocol's mean over categories. The group label lists only the overrides that differ
-between groups. All runs must share one protocol and IoU variant: the same predictions score
-very differently under the legacy and corrected IoU (datasets-and-eval.md §3.4).
+between groups, as short value labels (:mod:`gce.pipeline.naming`). All runs must share one
+protocol and IoU variant: the same predictions score very differently under the legacy and
+corrected IoU (the two variants of :mod:`gce.metrics.evaluate`).
 """
 
 from __future__ import annotations

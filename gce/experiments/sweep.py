@@ -1,6 +1,6 @@
 """Grid sweeps over a recipe: one ``gce fit`` process per grid point, resumable, shared artifacts.
 
-``gce sweep RECIPE key=a,b other=x,y --seeds 0,1`` (issue 8 §2) expands Hydra-style comma
+``gce sweep RECIPE key=a,b other=x,y --seeds 0,1`` expands Hydra-style comma
 lists into their cartesian product, times the seeds. Every grid point's recipe is validated
 in-process before anything launches, so a typo in a grid value fails at once, naming the
 point's overrides. Each point then runs as its own process
