@@ -68,11 +68,13 @@ from gce.experiments.launch import (
     launch_subprocess,
 )
 from gce.pipeline import naming
-from gce.pipeline.lock import Holder, artifact_lock
+from gce.pipeline.lock import FileLock, Holder, LockHeldError, artifact_lock
 from gce.pipeline.runner import RUN_NAME_ENV
 from gce.tasks.interrupt import Interrupted, deferred, stop_on_signals
 
 SWEEP_FILE = "sweep.json"
+SWEEP_LOCK = ".sweep.lock"
+"""Held by the ``gce sweep`` process coordinating a sweep (one coordinator per sweep)."""
 LOGS_DIR = "logs"
 ERROR_TAIL_LINES = 30
 GROUP_ENV = "GCE_WANDB_GROUP"  # read by gce.tasks.tracking
@@ -617,9 +619,30 @@ class Sweep:
         Raises:
             Interrupted: SIGINT / SIGTERM arrived; the running points were stopped and are
                 recorded as ``interrupted`` (rerunning resumes them).
+            UserError: Another live ``gce sweep`` coordinates this sweep (its lock file
+                ``.sweep.lock`` in the sweep directory is held).
         """
         if jobs < 1:
             raise UserError(f"--jobs {jobs}: run at least one point at a time (--jobs 1).")
+        self.directory.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(self.directory / SWEEP_LOCK, f"sweep {self.name}")
+        try:
+            lock.acquire(wait=False, log=self.log)
+        except LockHeldError:
+            holder = lock.live_holder()
+            who = holder.describe() if holder else "another process"
+            raise UserError(
+                f"sweep '{self.name}' is already being run by another gce sweep ({who}; lock "
+                f"file {lock.path}); two coordinators would overwrite each other's "
+                f"{SWEEP_FILE}. Wait for it to finish, or stop it (its points are recorded as "
+                "interrupted and resume on the next run)."
+            ) from None
+        try:
+            return self._run(jobs, launcher or launch_subprocess, poll_s)
+        finally:
+            lock.release()
+
+    def _run(self, jobs: int, launcher: Launcher, poll_s: float) -> int:
         pending = []
         for point in self.points:
             entry = self.entry(point)
@@ -645,7 +668,6 @@ class Sweep:
                 f"{jobs} at a time; state in {self.state_path}"
             )
             self._log_upstream(pending)
-        launcher = launcher or launch_subprocess
         running: dict[GridPoint, tuple[Handle, float, set[tuple[str, str]] | None]] = {}
         env = {**os.environ, GROUP_ENV: self.name}
         waiting_told: set[tuple[str, str]] = set()

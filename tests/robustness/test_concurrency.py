@@ -131,3 +131,19 @@ def test_sigterm_stops_the_sweep_its_children_and_records_them(
     state = json.loads(state_path.read_text())
     assert [p["status"] for p in state["points"]] == ["interrupted", "pending"]
     assert "interrupted by SIGTERM" in state["points"][0]["error"]
+
+
+def test_a_second_sweep_of_the_same_name_is_refused_while_the_first_runs(
+    fake_stage_recipe, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gce.experiments.sweep import SWEEP_LOCK
+    from gce.pipeline.lock import FileLock
+
+    recipe, _, runs_log = fake_stage_recipe
+    directory = recipe.parent / "runs" / "sweeps" / "twice"
+    directory.mkdir(parents=True)
+    with FileLock(directory / SWEEP_LOCK):  # "the first gce sweep" coordinates it
+        assert cli.main(["sweep", str(recipe), "pose.epochs=1,2", "--name", "twice"]) == 2
+    err = capsys.readouterr().err
+    assert "already being run by another gce sweep" in err and f"pid {os.getpid()}" in err
+    assert not runs_log.exists()
