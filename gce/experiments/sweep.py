@@ -635,7 +635,8 @@ class Sweep:
                 f"sweep '{self.name}' is already being run by another gce sweep ({who}; lock "
                 f"file {lock.path}); two coordinators would overwrite each other's "
                 f"{SWEEP_FILE}. Wait for it to finish, or stop it (its points are recorded as "
-                "interrupted and resume on the next run)."
+                "interrupted and resume on the next run). If that process is gone on another "
+                f"host, its lock is taken over once it is {lock.stale_after_s:.0f} s old."
             ) from None
         try:
             return self._run(jobs, launcher or launch_subprocess, poll_s)
