@@ -12,9 +12,9 @@ Runs are grouped by recipe and their overrides except the seed keys (``seed`` an
 ``<stage>.seed``, or the sweep's ``--seed-keys``); each group shows the mean and the sample
 standard deviation (n − 1) over its runs of every metric, for each category and for the
 protocol's mean over categories. The group label lists only the overrides that differ
-between groups. All runs must share one protocol and IoU variant: the same predictions score
-very differently under the legacy and corrected IoU
-(docs/reference-behaviour.md#what-changes-the-numbers).
+between groups, as short value labels (:mod:`gce.pipeline.naming`). All runs must share one
+protocol and IoU variant: the same predictions score very differently under the legacy and
+corrected IoU (docs/reference-behaviour.md#what-changes-the-numbers).
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ import numpy as np
 import yaml
 
 from gce.errors import UserError
+from gce.experiments.sweep import read_state
+from gce.pipeline import naming
 from gce.registry import nearest
 
 RECORD = "artifact.json"
@@ -168,7 +170,7 @@ def _from_run_dir(path: Path) -> Path | None:
 
 
 def _from_sweep(path: Path) -> list[RunMetrics]:
-    state = json.loads((path / SWEEP_FILE).read_text(encoding="utf-8"))
+    state = read_state(path / SWEEP_FILE)
     stage = state.get("final_stage", "pose")
     keys = state.get("grid", {}).get("seed_keys") or None
     runs = []
@@ -282,15 +284,28 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(finite.mean()), std
 
 
-def _label(key: tuple[str, tuple[tuple[str, str], ...]], keys: list[Any]) -> str:
+def _label(
+    key: tuple[str, tuple[tuple[str, str], ...]], keys: list[Any], short: bool = True
+) -> str:
+    """The overrides that tell this group from the others (short value labels if ``short``)."""
     recipes = {k[0] for k in keys}
     counts: dict[tuple[str, str], int] = {}
     for _, overrides in keys:
         for item in overrides:
             counts[item] = counts.get(item, 0) + 1
     varying = [f"{k}={v}" for k, v in key[1] if counts[(k, v)] < len(keys)]
+    if short:  # a whole component node shows as its name (gce.pipeline.naming)
+        varying = [naming.override_label(item) for item in varying]
     parts = ([Path(key[0]).stem] if len(recipes) > 1 else []) + varying
     return " ".join(parts) or Path(key[0]).stem or "run"
+
+
+def _labels(keys: list[Any]) -> list[str]:
+    """One label per group: short ones, or the full overrides where short ones would collide."""
+    short = [_label(key, keys) for key in keys]
+    if len(set(short)) == len(short):
+        return short
+    return [_label(key, keys, short=False) for key in keys]
 
 
 def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) -> Comparison:
@@ -330,6 +345,7 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
     for run in runs:
         grouped.setdefault(run.group_key(), []).append(run)
     keys = list(grouped)
+    labels = dict(zip(keys, _labels(keys), strict=True))
     groups = []
     for key, members in grouped.items():
         members.sort(key=lambda r: (r.seed is None, r.seed or 0))
@@ -338,7 +354,7 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
             for row in (*first.classes, MEAN)
             for metric in chosen
         }
-        groups.append(GroupStats(_label(key, keys), tuple(members), stats))
+        groups.append(GroupStats(labels[key], tuple(members), stats))
     return Comparison(first.protocol, first.iou, first.classes, tuple(chosen), tuple(groups))
 
 
