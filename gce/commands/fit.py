@@ -98,9 +98,15 @@ def interrupt_message(
             f"Its artifact was not written; the last epoch-boundary checkpoint is {checkpoint}. "
             f"`{command}` continues from it"
         )
-    else:
+    elif not interrupted.completed_epochs:
         saved = (
             "Its artifact was not written and no epoch had finished, so there is no "
             f"checkpoint yet. `{command}` starts the stage again"
+        )
+    else:  # epochs finished but their checkpoint is gone (deleted, or checkpoints were off)
+        saved = (
+            f"Its artifact was not written and {checkpoint or 'the run directory'} does not "
+            f"exist, so the finished epochs cannot be continued. `{command}` starts the stage "
+            "again"
         )
     return f"{where}. {saved} (finished stages are reused)."

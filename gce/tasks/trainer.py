@@ -55,8 +55,11 @@ def build_trainer(
     config = loaded.recipe.trainer
     savers: list[Callback] = []
     if checkpoints:
-        # last.ckpt after every epoch, replaced atomically (Lightning >= 2.6 writes save_last
-        # only when a top-k checkpoint was saved, so it is the top-1 file under that name)
+        # last.ckpt after every training epoch, replaced atomically (Lightning >= 2.6 writes
+        # save_last only when a top-k checkpoint was saved, so it is the top-1 file under that
+        # name). save_on_train_epoch_end: by default ModelCheckpoint saves at the end of
+        # validation whenever check_val_every_n_epoch != 1, so with validation every 25 epochs
+        # an interrupt in epoch 13 would find no checkpoint at all.
         savers.append(
             ModelCheckpoint(
                 dirpath=run_dir / "checkpoints",
@@ -64,6 +67,7 @@ def build_trainer(
                 save_top_k=1,
                 every_n_epochs=1,
                 enable_version_counter=False,
+                save_on_train_epoch_end=True,
             )
         )
     if checkpoints and checkpoint_every_n_epochs:
@@ -74,6 +78,7 @@ def build_trainer(
                 auto_insert_metric_name=False,
                 save_top_k=-1,
                 every_n_epochs=checkpoint_every_n_epochs,
+                save_on_train_epoch_end=True,
             )
         )
     all_callbacks: list[Callback] = [*savers, *callbacks]

@@ -97,6 +97,49 @@ class LinearPose(Stage):
         return {"loss": float(trainer.callback_metrics["train/loss_epoch"])}
 
 
+class _ValidatedRegression(_Regression):
+    def validation_step(self, batch: tuple[torch.Tensor, torch.Tensor], batch_idx: int) -> Any:
+        x, y = batch
+        self.log("val/loss", torch.nn.functional.mse_loss(self.layer(x), y))
+
+
+class ValidatedLinearPose(LinearPose):
+    """:class:`LinearPose` that validates every ``pose.val_every_n_epochs`` epochs."""
+
+    def run(self, context: StageContext) -> dict[str, Any]:
+        from gce.tasks.trainer import build_trainer
+
+        pose = self.loaded.recipe.pose
+        module = _ValidatedRegression()
+        loader = DataLoader(
+            _Noisy(context.seed),
+            batch_size=BATCH,
+            sampler=EpochSampler(SAMPLES, shuffle=True, seed=context.seed),
+        )
+        validation = DataLoader(
+            _Noisy(context.seed + 1),
+            batch_size=BATCH,
+            sampler=EpochSampler(BATCH, shuffle=False, seed=context.seed),
+        )
+        trainer = build_trainer(
+            self.loaded,
+            self.name,
+            context.run_dir,
+            context.run_name,
+            pose.epochs,
+            check_val_every_n_epoch=pose.val_every_n_epochs,
+            num_sanity_val_steps=0,
+        )
+        trainer.fit(
+            module,
+            train_dataloaders=loader,
+            val_dataloaders=validation,
+            ckpt_path=context.resume_from,
+        )
+        torch.save(module.state_dict(), context.artifact_dir / WEIGHTS_FILE)
+        return {"loss": float(trainer.callback_metrics["train/loss_epoch"])}
+
+
 class KilledMidWrite(LinearPose):
     """Writes half an artifact, then dies by SIGKILL (no clean-up code can run)."""
 
