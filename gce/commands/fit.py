@@ -1,4 +1,4 @@
-"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--print-config]``.
+"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--verify]``.
 
 Runs the recipe's stages in order (paper §3: shape_stage1 -> prototypes -> shape_stage2 ->
 pose), skipping every stage whose artifact is already in the store.
@@ -42,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue an interrupted stage from the last.ckpt of its run directory",
     )
     parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="check the sha256 of every file of every reused artifact (sizes are always "
+        "checked, contents on an artifact's first reuse)",
+    )
+    parser.add_argument(
         "--print-config", action="store_true", help="print the resolved recipe and exit"
     )
 
@@ -55,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True, highlight=False, markup=False)
     try:
         with stop_on_signals():
-            pipeline = Pipeline(loaded, log=console.print)
+            pipeline = Pipeline(loaded, log=console.print, verify=args.verify)
             results = pipeline.run(args.stage, args.force, resume=args.resume)
     except Interrupted as interrupted:
         sys.stderr.write(f"error: {interrupt_message(interrupted, loaded, args.stage)}\n")

@@ -298,6 +298,9 @@ def resolve_source(path: str | Path, recipe: str | Path | None = None) -> Export
                 f"{path}: not a pose artifact (expected artifact.json and network.pt inside, "
                 "as in <runs>/artifacts/pose/<hash>/)."
             )
+        from gce.pipeline.manifest import check
+
+        check(path, contents=True)  # a truncated or replaced file is refused, not exported
         record = json.loads(record_path.read_text())
         if record.get("stage") != "pose":
             raise UserError(f"{path}: a {record.get('stage')!r} artifact, not a pose one.")

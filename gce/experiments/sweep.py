@@ -43,6 +43,7 @@ from typing import Any, Protocol
 
 from gce.config.recipe import LoadedRecipe, load_recipe
 from gce.errors import DataError, RecipeError, UserError
+from gce.pipeline.manifest import DamagedArtifactError
 
 SWEEP_FILE = "sweep.json"
 LOGS_DIR = "logs"
@@ -506,7 +507,10 @@ class Sweep:
             pipeline = self._pipeline(point)
             found = {}
             for stage in self.loaded[point.name].recipe.stages:
-                artifact = pipeline.artifact(stage)
+                try:
+                    artifact = pipeline.artifact(stage)
+                except DamagedArtifactError:  # the point runs and reports it with its fix
+                    continue
                 if artifact is not None:
                     found[stage] = {"hash": artifact.hash, "path": str(artifact.path.resolve())}
             return found
@@ -596,7 +600,7 @@ class Sweep:
                 return
             store = self._pipeline(point).store
             for stage, digest in needs:
-                target = stored if store.get(stage, digest) is not None else needed
+                target = stored if store.has(stage, digest) else needed
                 target.setdefault(stage, set()).add(digest)
         for stage in self.loaded[pending[0].name].recipe.stages[:-1]:
             train, reuse = len(needed.get(stage, ())), len(stored.get(stage, ()))
@@ -623,7 +627,7 @@ class Sweep:
                     return point
                 continue
             store = self._pipeline(point).store
-            waiting = {(s, d) for s, d in needs & busy if store.get(s, d) is None}
+            waiting = {(s, d) for s, d in needs & busy if not store.has(s, d)}
             if not waiting:
                 return point
         return None

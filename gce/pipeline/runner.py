@@ -25,6 +25,7 @@ import dataclasses
 import datetime as dt
 import importlib
 import json
+import shlex
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -33,6 +34,7 @@ from typing import Any, ClassVar
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
+from gce.pipeline.manifest import DamagedArtifactError
 from gce.pipeline.store import Artifact, ArtifactStore, artifact_hash, fingerprint_data
 from gce.tasks.interrupt import Interrupted
 
@@ -156,14 +158,20 @@ class Pipeline:
     Args:
         loaded: The validated recipe.
         log: Console printer (default: ``print``).
+        verify: Check the sha256 of every file of every reused artifact (``--verify``), not
+            only on its first reuse.
     """
 
-    def __init__(self, loaded: LoadedRecipe, log: Callable[[str], None] = print) -> None:
+    def __init__(
+        self, loaded: LoadedRecipe, log: Callable[[str], None] = print, verify: bool = False
+    ) -> None:
         self.loaded = loaded
         self.log = log
         recipe = loaded.recipe
         self.runs_root = Path(recipe.paths.runs)
-        self.store = ArtifactStore(recipe.paths.artifacts or self.runs_root / "artifacts")
+        self.store = ArtifactStore(
+            recipe.paths.artifacts or self.runs_root / "artifacts", verify=verify
+        )
         data = recipe.data
         if data is not None:  # e.g. SynthCat generates itself before anything is hashed
             prepare = getattr(data.build_class(loaded.registry), "prepare", None)
@@ -216,8 +224,19 @@ class Pipeline:
         return self._stages[name]
 
     def artifact(self, name: str) -> Artifact | None:
-        """Return the stored artifact of stage ``name`` for this recipe, if it exists."""
-        return self.store.get(name, self.artifact_hash(name))
+        """Return the stored artifact of stage ``name`` for this recipe, if it exists.
+
+        Raises:
+            DamagedArtifactError: It exists but does not match its manifest; the message names
+                the ``gce fit ... --stage NAME --force`` that rebuilds it.
+        """
+        try:
+            return self.store.get(name, self.artifact_hash(name))
+        except DamagedArtifactError as error:
+            command = shlex.join(
+                ["gce", "fit", str(self.loaded.source), *self.loaded.overrides, "--stage", name]
+            )
+            raise error.with_fix(f"`{command} --force` rebuilds it") from None
 
     def resumable_run(self, name: str) -> Path | None:
         """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``."""
@@ -266,8 +285,8 @@ class Pipeline:
     def _run_stage(self, name: str, force: bool, resume: bool = False) -> StageResult:
         stage = self._stages[name]
         digest = self.artifact_hash(name)
-        existing = self.store.get(name, digest)
-        if existing is not None and not force:
+        existing = None if force else self.artifact(name)  # --force replaces a damaged one
+        if existing is not None:
             self.log(
                 f"[{name}] skipped: artifact {digest} exists ({existing.path}); --force reruns it"
             )
@@ -311,8 +330,7 @@ class Pipeline:
         except Interrupted as interrupted:
             interrupted.stage, interrupted.run_dir = name, run_dir
             raise
-        artifact = self.store.get(name, digest)
-        assert artifact is not None
+        artifact = Artifact(name, digest, self.store.path(name, digest))  # its first reuse
         _write_run_record(run_dir, name, digest, finished=True)
         self.log(f"[{name}] done: {artifact.path}")
         return StageResult(name, artifact, False, run_dir)

@@ -11,8 +11,12 @@ and changing a pose option never retrains the shape stages. An artifact is writt
 temporary sibling directory and renamed into place only when complete: a directory under its
 final name is always whole, and a crashed run leaves only a ``.tmp-*`` directory that is
 never read (and is cleaned on the next write of the same artifact). The record
-``artifact.json``, whose presence is what :meth:`ArtifactStore.get` checks, is written last,
-and the renames run with SIGINT / SIGTERM held (:func:`gce.tasks.interrupt.deferred`).
+``artifact.json`` and then the file manifest (:mod:`gce.pipeline.manifest`: path, size and
+sha256 of every file) are written last, and the renames run with SIGINT / SIGTERM held
+(:func:`gce.tasks.interrupt.deferred`). :meth:`ArtifactStore.get` hands out an artifact only
+when it matches its manifest: sizes on every reuse, contents (sha256) on its first reuse and
+whenever the store verifies (``gce fit --verify``). A damaged artifact, or one without a
+manifest, raises :class:`~gce.pipeline.manifest.DamagedArtifactError` and is never reused.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from typing import Any
 
 from gce import __version__
 from gce.errors import DataError
+from gce.pipeline import manifest as file_manifest
+from gce.pipeline.manifest import DamagedArtifactError
 from gce.tasks.interrupt import deferred
 
 MANIFEST_NAMES = ("manifest.json", "MANIFEST.json")
@@ -37,6 +43,8 @@ MANIFEST_NAMES = ("manifest.json", "MANIFEST.json")
 
 RECORD = "artifact.json"
 HASH_LENGTH = 16
+VERIFIED = ".verified"
+"""Beside the manifest: the sha256 of the manifest whose contents were last checked in full."""
 
 
 def canonical_json(value: Any) -> str:
@@ -127,19 +135,57 @@ class ArtifactStore:
 
     Args:
         root: Store directory (``runs/artifacts`` by default in recipes).
+        verify: Check every file's sha256 on every :meth:`get` (``gce fit --verify``), not only
+            on an artifact's first reuse.
     """
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, verify: bool = False) -> None:
         self.root = Path(root)
+        self.verify = verify
 
     def path(self, stage: str, digest: str) -> Path:
         """Return where the artifact ``stage/digest`` lives (whether or not it exists)."""
         return self.root / stage / digest
 
     def get(self, stage: str, digest: str) -> Artifact | None:
-        """Return the complete artifact ``stage/digest``, or None."""
+        """Return the artifact ``stage/digest`` once it matches its manifest; None if absent.
+
+        Sizes are checked every time; contents on the first reuse (then remembered in
+        :data:`VERIFIED`) and always when the store verifies.
+
+        Raises:
+            DamagedArtifactError: The directory exists but a file is missing, truncated or
+                changed, its manifest is unreadable, or it has none (an older gce's artifact).
+        """
         path = self.path(stage, digest)
-        return Artifact(stage, digest, path) if (path / RECORD).is_file() else None
+        if not path.is_dir():
+            return None
+        marker = path / VERIFIED
+        try:
+            known = marker.read_text().strip()
+        except (OSError, UnicodeDecodeError):
+            known = None
+        raw = file_manifest.check(path, contents=False)
+        fingerprint = hashlib.sha256(raw).hexdigest()
+        if self.verify or known != fingerprint:
+            file_manifest.check(path, contents=True)
+            with contextlib.suppress(OSError):  # a read-only store verifies every time
+                marker.write_text(fingerprint + "\n")
+        artifact = Artifact(stage, digest, path)
+        try:
+            record = artifact.record()
+        except ValueError as error:  # unreachable unless the manifest was rewritten as well
+            raise DamagedArtifactError(path, f"{RECORD} is not valid JSON ({error})") from None
+        if not isinstance(record, dict) or record.get("hash") != digest:
+            raise DamagedArtifactError(path, f"{RECORD} is not the record of artifact {digest}")
+        return artifact
+
+    def has(self, stage: str, digest: str) -> bool:
+        """Whether a whole artifact ``stage/digest`` is stored (False when absent or damaged)."""
+        try:
+            return self.get(stage, digest) is not None
+        except DamagedArtifactError:
+            return False
 
     @contextlib.contextmanager
     def write(self, stage: str, digest: str, record: Mapping[str, Any]) -> Iterator[Path]:
@@ -167,6 +213,7 @@ class ArtifactStore:
                 **record,
             }
             (temporary / RECORD).write_text(json.dumps(_plain(full_record), indent=2))
+            file_manifest.write(temporary)  # last: it vouches for every file above
             with deferred():  # SIGINT / SIGTERM wait until the renames are done
                 if final.exists():
                     retired = final.parent / f".old-{digest}-{os.getpid()}"
