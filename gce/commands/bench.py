@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--out", help="JSON file (default docs/benchmarks/bench-...-DATE.json)")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
     parser.add_argument("--repeat", type=int, default=2, help="timed runs per measure (median)")
     parser.add_argument(
         "--measures",
@@ -103,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or (
         Path("docs/benchmarks") / f"bench-{name}-{args.device}-{datetime.date.today()}.json"
     )
+    from gce.commands.outputs import claim_file
+
+    claim_file(out, args.force)
     report = run_bench(options, log=log.print, checkpoint=lambda part: write_report(part, out))
     print_report(report, Console(highlight=False, width=200))
     log.print(f"wrote {write_report(report, out)}")

@@ -8,6 +8,7 @@ only the run and artifact files, so the result does not depend on the wandb mode
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 from rich.console import Console
 
@@ -23,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", help="write compare.md, compare.csv, compare_runs.csv here")
     parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out folder another verb or you filled",
+    )
+    parser.add_argument(
         "--metrics",
         help="comma-separated columns (default: IoU25,IoU50,IoU75,5deg2cm,5deg5cm,10deg2cm,"
         "10deg5cm where present)",
@@ -31,12 +37,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Collect the runs, aggregate over seeds, print and write the table."""
+    from gce.commands.outputs import output_folder
+
     metrics = [m for m in args.metrics.split(",") if m] if args.metrics else None
-    comparison = compare(find_runs(args.runs), metrics)
-    console = Console(highlight=False)
-    for table in rich_tables(comparison):
-        console.print(table)
-    if args.out:
-        for path in write_comparison(comparison, args.out):
-            Console(stderr=True, highlight=False).print(f"wrote {path}")
+    with contextlib.ExitStack() as stack:
+        out = None
+        if args.out:
+            out = stack.enter_context(output_folder(args.out, "compare", args.force))
+        comparison = compare(find_runs(args.runs), metrics)
+        console = Console(highlight=False)
+        for table in rich_tables(comparison):
+            console.print(table)
+        written = write_comparison(comparison, out) if out is not None else []
+    for path in written:
+        Console(stderr=True, highlight=False).print(f"wrote {path}")
     return 0

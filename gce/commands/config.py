@@ -13,6 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recipe", help="recipe YAML file (e.g. recipes/synthcat.yaml)")
     parser.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     parser.add_argument("--out", help="also write the resolved recipe into this directory")
+    parser.add_argument(
+        "--force", action="store_true", help="write into a non-empty --out gce did not fill"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -22,6 +25,9 @@ def run(args: argparse.Namespace) -> int:
     for line in plugin_versions(loaded.recipe, loaded.registry):
         sys.stdout.write(f"# {line}\n")
     if args.out:
-        path = loaded.save(args.out)
+        from gce.commands.outputs import output_folder
+
+        with output_folder(args.out, "config", args.force) as out:
+            path = loaded.save(out)
         sys.stderr.write(f"wrote {path}\n")
     return 0

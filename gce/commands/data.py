@@ -80,10 +80,14 @@ def add_show_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test", help="split to pick the frame from")
     parser.add_argument("--index", type=int, default=0, help="frame index within the split")
     parser.add_argument("--out", type=Path, required=True, help="output PNG")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
 
 
 def run_show(args: argparse.Namespace) -> int:
     """Draw the GT boxes and axes of one frame and write the image."""
+    from gce.commands.outputs import claim_file
+
+    claim_file(args.out, args.force)
     reader = _reader(args)
     frames = reader.frames(args.split)
     if not frames:

@@ -12,10 +12,12 @@ recursively for ``*.pkl`` (sorted by path) or one file. Prints a table per IoU v
 from __future__ import annotations
 
 import argparse
+import contextlib
 import warnings
 
 from rich.console import Console
 
+from gce.commands.outputs import output_folder
 from gce.errors import UserError
 from gce.metrics.protocols import PROTOCOLS
 
@@ -51,20 +53,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--iou-thresholds", type=_numbers, help="3D IoU thresholds, e.g. 0.1,0.25,0.5,0.75"
     )
     parser.add_argument("--out", help="folder for metrics.md / .csv / .json and the AP curve plots")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out folder another verb or you filled",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``gce evaluate``; returns the exit code (user mistakes raise ``UserError``)."""
-    from gce.metrics.evaluate import evaluate_path
-    from gce.metrics.results_io import EvaluationWarning
-    from gce.metrics.tables import rich_table, write_tables
-
     console = Console()
     if not console.is_terminal:  # logs and pipes: do not squash the table into 80 columns
         console = Console(width=160)
     errors = Console(stderr=True)
     if args.iou_thresholds is not None and any(not 0 <= t <= 1 for t in args.iou_thresholds):
         raise UserError(f"--iou-thresholds must lie in [0, 1], got {args.iou_thresholds}.")
+    with contextlib.ExitStack() as stack:
+        if args.out is not None:
+            stack.enter_context(output_folder(args.out, "evaluate", args.force))
+        return _evaluate(args, console, errors)
+
+
+def _evaluate(args: argparse.Namespace, console: Console, errors: Console) -> int:
+    from gce.metrics.evaluate import evaluate_path
+    from gce.metrics.results_io import EvaluationWarning
+    from gce.metrics.tables import rich_table, write_tables
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", EvaluationWarning)
         results = evaluate_path(

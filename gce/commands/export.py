@@ -23,11 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--recipe",
         help="the recipe the checkpoint was trained with (the run's resolved recipe.yaml)",
     )
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
 
 
 def run(args: argparse.Namespace) -> int:
     """Export, then say what the file holds."""
-    out = export_model(args.source, args.out, recipe=args.recipe)
+    from gce.commands.outputs import claim_file
+
+    out = export_model(args.source, claim_file(args.out, args.force), recipe=args.recipe)
     content = read_export(out)
     encoder = content["image_encoder"]
     weights = (

@@ -12,8 +12,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from gce.errors import UserError
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the verb's arguments."""
@@ -33,13 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Import, write ``--out``, print what was consumed; 0 on success."""
+    from gce.commands.outputs import claim_file
     from gce.delivery.agpose_import import import_agpose, save_import
 
-    out: Path = args.out
-    if out.exists() and not args.force:
-        raise UserError(f"{out} exists; pass --force to overwrite it or choose another --out")
-    if out.exists() and out.is_dir():
-        raise UserError(f"--out {out} is a directory; name a file such as {out / 'model.pt'}")
+    out = claim_file(args.out, args.force)
     network, section = import_agpose(args.checkpoint, args.dataset)
     report = network.import_report
     save_import(network, section, args.dataset, str(args.checkpoint), out)

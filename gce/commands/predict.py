@@ -50,6 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="depth units per metre of integer depth images (default 1000: millimetres)",
     )
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out folder another verb or you filled",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--dinov2-weights", help="local DINOv2 weights file the model references")
     parser.add_argument("--seed", type=int, default=0, help="seed of the point choice")
@@ -183,10 +188,7 @@ def _as_json(prediction: dict[str, Any]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Predict every frame; write ``poses.json`` and ``overlay.png`` per frame."""
-    from gce.data.records import check_intrinsics_fit, read_rgb
     from gce.delivery.predict import load_model
-    from gce.geometry.camera import Intrinsics
-    from gce.viz.overlays import draw_prediction_overlay
 
     if args.mask and not args.category:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")
@@ -195,11 +197,22 @@ def run(args: argparse.Namespace) -> int:
     labels = parse_labels(args.labels) if args.instances else None
     K = read_intrinsics(args.intrinsics)
     frames = _frames(args)
-    model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
-    names = [args.category] if args.mask else list(labels.values())
-    for name in names:
-        model.category_id(name, "--category" if args.mask else "--labels")
-    out = Path(args.out)
+    from gce.commands.outputs import output_folder
+
+    with output_folder(args.out, "predict", args.force) as out:
+        model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
+        names = [args.category] if args.mask else list(labels.values())
+        for name in names:
+            model.category_id(name, "--category" if args.mask else "--labels")
+        _predict_frames(args, model, frames, labels, K, out)
+    return 0
+
+
+def _predict_frames(args: argparse.Namespace, model, frames, labels, K, out: Path) -> None:
+    from gce.data.records import check_intrinsics_fit, read_rgb
+    from gce.geometry.camera import Intrinsics
+    from gce.viz.overlays import draw_prediction_overlay
+
     single = not Path(args.rgb).is_dir()
     for stem, rgb_path, depth_path, mask_path in frames:
         absent: list[int] = []
@@ -254,4 +267,3 @@ def run(args: argparse.Namespace) -> int:
         cv2.imwrite(str(target / "overlay.png"), overlay[:, :, ::-1])
         note = f" (labelled ids not in this frame: {absent})" if absent else ""
         sys.stderr.write(f"{stem}: {len(predictions)} object(s) -> {target / 'poses.json'}{note}\n")
-    return 0

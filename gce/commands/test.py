@@ -13,6 +13,7 @@ from pathlib import Path
 
 from rich.console import Console
 
+from gce.commands.outputs import output_folder
 from gce.config.recipe import load_recipe
 from gce.errors import UserError
 from gce.pipeline.runner import Pipeline
@@ -23,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recipe", help="the recipe the pose stage was trained with")
     parser.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     parser.add_argument("--out", help="output folder (default: runs/<recipe>/test/<time>)")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out folder another verb or you filled",
+    )
 
 
 def _load(args: argparse.Namespace):
@@ -54,9 +60,9 @@ def _out_dir(loaded, args: argparse.Namespace, verb: str) -> Path:
 def run(args: argparse.Namespace) -> int:
     """Test the trained pose network; write results and tables."""
     loaded, stage, datamodule, network = _load(args)
-    out = _out_dir(loaded, args, "test")
-    loaded.save(out)
-    stage.test(stage.task(network), datamodule, out, out / "logs")
+    with output_folder(_out_dir(loaded, args, "test"), "test", args.force) as out:
+        loaded.save(out)
+        stage.test(stage.task(network), datamodule, out, out / "logs")
     Console(stderr=True).print(f"results and tables in {out}")
     return 0
 
@@ -66,20 +72,20 @@ def run_validate(args: argparse.Namespace) -> int:
     from gce.tasks.trainer import build_trainer
 
     loaded, stage, datamodule, network = _load(args)
-    out = _out_dir(loaded, args, "validate")
-    loaded.save(out)
-    trainer = build_trainer(
-        loaded,
-        "pose",
-        out,
-        "validate",
-        1,
-        devices=1,
-        strategy="auto",
-        num_nodes=1,
-        checkpoints=False,
-    )
-    metrics = trainer.validate(stage.task(network), datamodule=datamodule, verbose=False)
+    with output_folder(_out_dir(loaded, args, "validate"), "validate", args.force) as out:
+        loaded.save(out)
+        trainer = build_trainer(
+            loaded,
+            "pose",
+            out,
+            "validate",
+            1,
+            devices=1,
+            strategy="auto",
+            num_nodes=1,
+            checkpoints=False,
+        )
+        metrics = trainer.validate(stage.task(network), datamodule=datamodule, verbose=False)
     console = Console()
     for name, value in sorted((metrics[0] if metrics else {}).items()):
         console.print(f"{name:<20} {value:8.2f}")

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from gce.config.recipe_schema import PoseConfig
+from gce.errors import UserError
 from gce.pipeline.runner import LAST_CHECKPOINT, Stage, StageContext
 from gce.registry import Registry
 
@@ -170,6 +171,11 @@ class PoseStage(Stage):
         from gce.tasks.trainer import build_trainer
 
         task.results_dir = out_dir / RESULTS_DIR
+        if task.results_dir.is_dir() and any(task.results_dir.iterdir()):
+            raise UserError(
+                f"{task.results_dir} already holds result files of an earlier test; they would "
+                "be scored with the new ones. Remove the folder or choose another output folder."
+            )
         tester = build_trainer(
             self.loaded,
             self.name,
