@@ -185,7 +185,7 @@ class Pipeline:
         if name not in self._hashes:
             stage = self._stage(name)
             inputs = {dep: self.artifact_hash(dep) for dep in stage.consumes}
-            data = fingerprint_data(stage.data_paths())
+            data = fingerprint_data(stage.data_paths(), exclude=(self.runs_root, self.store.root))
             self._hashes[name] = artifact_hash(name, stage.config(), inputs, data)
         return self._hashes[name]
 

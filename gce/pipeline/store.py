@@ -66,16 +66,19 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def fingerprint_data(paths: Sequence[str | Path]) -> str:
+def fingerprint_data(paths: Sequence[str | Path], exclude: Sequence[str | Path] = ()) -> str:
     """Fingerprint data roots: a manifest's hash, else relative path + size + mtime of files.
 
     Args:
         paths: Files or directories the stage reads.
+        exclude: Folders left out (the runs folder and the store, when a recipe puts them
+            inside the data root: what gce writes must not change the data's fingerprint).
 
     Raises:
         DataError: A path does not exist.
     """
     digest = hashlib.sha256()
+    excluded = [Path(folder).resolve() for folder in exclude]
     for raw in paths:
         path = Path(raw)
         if not path.exists():
@@ -89,6 +92,16 @@ def fingerprint_data(paths: Sequence[str | Path]) -> str:
             digest.update(b"manifest:" + manifest.read_bytes())
             continue
         files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+        skip = [e.relative_to(path.resolve()) for e in excluded if e.is_relative_to(path.resolve())]
+        if Path() in skip:
+            raise DataError(
+                f"data path {path} is also where gce writes its runs or artifacts; set the "
+                "recipe's paths.runs (and paths.artifacts) to a folder outside the data."
+            )
+        if skip:
+            files = [
+                f for f in files if not any(f.relative_to(path).is_relative_to(s) for s in skip)
+            ]
         for file in files:
             stat = file.stat()
             relative = file.relative_to(path) if file != path else Path(file.name)

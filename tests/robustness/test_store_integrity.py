@@ -131,3 +131,26 @@ def test_export_refuses_a_pose_artifact_with_a_truncated_network(
     err = refused(capsys, ["export", str(artifact), "--out", str(tmp_path / "model.pt")])
     assert "network.pt has 10 bytes, its manifest says 64" in err
     assert not (tmp_path / "model.pt").exists()
+
+
+def test_runs_folder_inside_the_data_root_does_not_retrain(
+    fake_stage_recipe, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``paths.runs`` under ``data.root``: what gce writes never changes the data fingerprint."""
+    recipe, data, log = fake_stage_recipe
+    runs_inside = f"paths.runs={data / 'runs'}"
+    assert main(["fit", str(recipe), runs_inside]) == 0
+    assert main(["fit", str(recipe), runs_inside]) == 0
+    assert runs(log) == ["shape_stage1", "pose"]  # the second fit reused both
+    (data / "b.txt").write_text("new data")  # a real change still retrains
+    assert main(["fit", str(recipe), runs_inside]) == 0
+    assert runs(log) == ["shape_stage1", "pose"] * 2
+
+
+def test_runs_folder_equal_to_the_data_root_is_refused(
+    fake_stage_recipe, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recipe, data, log = fake_stage_recipe
+    err = refused(capsys, ["fit", str(recipe), f"paths.runs={data}"])
+    assert f"data path {data} is also where gce writes its runs" in err
+    assert not log.exists()
