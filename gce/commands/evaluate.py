@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     if not console.is_terminal:  # logs and pipes: do not squash the table into 80 columns
         console = Console(width=160)
-    errors = Console(stderr=True)
+    errors = Console(stderr=True, soft_wrap=True)  # a wrapped file path cannot be copied
     if args.iou_thresholds is not None and any(not 0 <= t <= 1 for t in args.iou_thresholds):
         raise UserError(f"--iou-thresholds must lie in [0, 1], got {args.iou_thresholds}.")
     with contextlib.ExitStack() as stack:

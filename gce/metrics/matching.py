@@ -350,7 +350,9 @@ def match_blocks(
         rows = np.arange(pose_scan.shape[0])[:, None]
         rot = errors[rows, pose_scan, 0][None]
         shift = errors[rows, pose_scan, 1][None]
-        pose_ok = ~(rot > degrees) & ~(shift > shifts)
+        # the reference skips a pair when `error > threshold`, so a NaN error (a singular sR)
+        # passed as a hit; `<=` is the same test for every number and never passes NaN
+        pose_ok = (rot <= degrees) & (shift <= shifts)
         pose_tp, _ = greedy_match(pose_ok, pose_scan)
         part["pose_tp"].append(pose_tp)
         part["pose_scores"].append(scores[kept_pred])

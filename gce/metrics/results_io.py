@@ -138,12 +138,40 @@ def _check_last_row(RTs: np.ndarray, source: str, key: str) -> None:
         )
 
 
+SINGULAR_DET = 1e-12
+"""``|det(sR)|`` at or below this (an object of 0.1 mm scale) leaves the rotation undefined."""
+
+
+def _warn_singular(RTs: np.ndarray, source: str, key: str) -> None:
+    if RTs.shape[0] == 0 or not np.issubdtype(RTs.dtype, np.floating):
+        return
+    with np.errstate(invalid="ignore", over="ignore"):
+        det = np.linalg.det(RTs[:, :3, :3].astype(np.float64))
+    bad = np.flatnonzero(
+        np.isfinite(RTs[:, :3, :3]).all(axis=(1, 2)) & ~(np.abs(det) > SINGULAR_DET)
+    )
+    if bad.size == 0:
+        return
+    what = (
+        "GT instance(s) whose rotation is undefined: they can never be matched and count as "
+        "misses. Fix these GT poses"
+        if key == "gt_RTs"
+        else "prediction(s) whose rotation is undefined: their pose errors are NaN and never a hit"
+    )
+    warnings.warn(
+        f"{source}: key '{key}' has a singular rotation-scale block sR (|det| <= "
+        f"{SINGULAR_DET:g}) at index {bad.tolist()}: {bad.size} {what}.",
+        EvaluationWarning,
+        stacklevel=4,
+    )
+
+
 def _warn_not_finite(array: np.ndarray, source: str, key: str) -> None:
     if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
         count = int(np.count_nonzero(~np.isfinite(array)))
         warnings.warn(
-            f"{source}: key '{key}' holds {count} NaN/inf value(s); evaluating as the reference "
-            "does (NaN IoUs never match; NaN pose errors pass the threshold tests).",
+            f"{source}: key '{key}' holds {count} NaN/inf value(s); a NaN IoU or pose error is "
+            "never a hit (the reference evaluator counts a NaN pose error as one; gce does not).",
             EvaluationWarning,
             stacklevel=4,
         )
@@ -191,6 +219,8 @@ def validate_result(
     _check_last_row(arrays["pred_RTs"], source, "pred_RTs")
     for key in ("gt_RTs", "gt_scales", "pred_RTs", "pred_scales", "pred_scores"):
         _warn_not_finite(arrays[key], source, key)
+    _warn_singular(arrays["gt_RTs"], source, "gt_RTs")
+    _warn_singular(arrays["pred_RTs"], source, "pred_RTs")
     boxes = arrays.get("pred_bboxes")
     if boxes is not None and boxes.size and np.any(np.all(boxes == 0, axis=1)):
         warnings.warn(
