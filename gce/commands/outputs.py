@@ -99,6 +99,8 @@ def output_folder(
             the same names are replaced; the others stay).
         option: The command-line option that named it, for messages.
 
+    A folder this call created is removed again when the block fails before writing a file.
+
     Raises:
         UserError: It lies in the artifact store, is a file, or holds files this verb did not
             write and ``force`` is not given.
@@ -107,6 +109,7 @@ def output_folder(
     _refuse_store(folder, option)
     if folder.exists() and not folder.is_dir():
         raise UserError(f"{option} {folder} is a file; name a folder.")
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     marker = folder / MARKER
     previous = _read_marker(marker)
@@ -128,7 +131,15 @@ def output_folder(
     else:
         kept = present
     _write_marker(marker, verb, kept, None)
-    yield folder
+    try:
+        yield folder
+    except BaseException:
+        if created and not _files(folder):  # a failed first run leaves no empty folder behind
+            marker.unlink(missing_ok=True)
+            _prune_empty(folder)
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     _write_marker(marker, verb, kept, sorted(_files(folder) - kept))
 
 
