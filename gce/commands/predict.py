@@ -88,8 +88,10 @@ def read_intrinsics(path: str | Path) -> np.ndarray:
             f"{path}: found {len(values)} numbers; expected a 3×3 matrix (9 numbers) or "
             "'fx fy cx cy' (4 numbers)."
         )
-    if not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise UserError(f"{path}: fx and fy must be positive finite numbers, got K = {k.tolist()}.")
+    from gce.data.records import check_intrinsics
+    from gce.geometry.camera import Intrinsics
+
+    check_intrinsics(Intrinsics.from_matrix(k), str(path))
     return k
 
 
@@ -106,7 +108,18 @@ def parse_labels(text: str | None) -> dict[int, str]:
         key, sep, name = item.strip().partition(":")
         if not sep or not key.strip().isdigit() or not name.strip():
             raise UserError(f"--labels: {item!r} is not ID:CATEGORY (e.g. 1:cup,2:bottle).")
-        labels[int(key)] = name.strip()
+        index = int(key)
+        if index == 0:
+            raise UserError(
+                f"--labels: {item!r} labels id 0, which is the background of an instance mask "
+                "(every pixel without an object); object ids start at 1."
+            )
+        if index in labels:
+            raise UserError(
+                f"--labels: id {index} is labelled twice ({labels[index]!r} and {name.strip()!r}); "
+                "give each instance id one category."
+            )
+        labels[index] = name.strip()
     return labels
 
 
@@ -197,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
     labels = parse_labels(args.labels) if args.instances else None
     K = read_intrinsics(args.intrinsics)
     frames = _frames(args)
+    _read_frame(args, K, frames[0][1], frames[0][2])  # bad input fails before the model loads
     from gce.commands.outputs import output_folder
 
     with output_folder(args.out, "predict", args.force) as out:
@@ -208,27 +222,35 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _predict_frames(args: argparse.Namespace, model, frames, labels, K, out: Path) -> None:
+def _read_frame(
+    args: argparse.Namespace, K: np.ndarray, rgb_path: Path, depth_path: Path
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read and check one frame's colour and depth images against each other and ``K``."""
     from gce.data.records import check_intrinsics_fit, read_rgb
     from gce.geometry.camera import Intrinsics
+
+    rgb = read_rgb(rgb_path)
+    depth = read_depth(depth_path)
+    shape = rgb.shape[:2]
+    _check_size(shape, rgb_path, depth_path, depth)
+    check_intrinsics_fit(Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})")
+    if not (np.nan_to_num(depth) > 0).any():
+        raise UserError(
+            f"{depth_path}: every depth value is zero or not a number; this frame has no "
+            "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
+            "--depth-scale, or a float .npy in metres)."
+        )
+    return rgb, depth
+
+
+def _predict_frames(args: argparse.Namespace, model, frames, labels, K, out: Path) -> None:
     from gce.viz.overlays import draw_prediction_overlay
 
     single = not Path(args.rgb).is_dir()
     for stem, rgb_path, depth_path, mask_path in frames:
         absent: list[int] = []
-        rgb = read_rgb(rgb_path)
-        depth = read_depth(depth_path)
+        rgb, depth = _read_frame(args, K, rgb_path, depth_path)
         shape = rgb.shape[:2]
-        _check_size(shape, rgb_path, depth_path, depth)
-        check_intrinsics_fit(
-            Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})"
-        )
-        if not (np.nan_to_num(depth) > 0).any():
-            raise UserError(
-                f"{depth_path}: every depth value is zero or not a number; this frame has no "
-                "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
-                "--depth-scale, or a float .npy in metres)."
-            )
         if args.mask:
             mask = read_binary_mask(mask_path)
             _check_size(shape, rgb_path, mask_path, mask)

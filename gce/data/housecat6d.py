@@ -32,7 +32,14 @@ from gce import safe_pickle
 from gce.categories import HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC, symmetric_ids
 from gce.data.models import dense_surface_samples, load_mesh
 from gce.data.reader import DatasetReader
-from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
+from gce.data.records import (
+    CheckReport,
+    FrameRecord,
+    InstanceLabel,
+    check_depth_png,
+    check_intrinsics,
+    layout_error,
+)
 from gce.errors import DataError, UserError
 from gce.geometry.camera import Intrinsics
 
@@ -74,7 +81,9 @@ def read_intrinsics(path: Path) -> Intrinsics:
         raise DataError(f"{path}: not a 3×3 matrix of numbers ({error}).") from error
     if values.size != 9:
         raise DataError(f"{path}: expected 9 numbers (a 3×3 K), found {values.size}.")
-    return Intrinsics.from_matrix(values.reshape(3, 3))
+    intrinsics = Intrinsics.from_matrix(values.reshape(3, 3))
+    check_intrinsics(intrinsics, str(path))
+    return intrinsics
 
 
 def _entry(labels: dict, key: str, i: int, shape: tuple[int, ...], path: Path) -> np.ndarray:
@@ -299,6 +308,12 @@ class HouseCat6D(DatasetReader):
             for folder, kind in (("depth", "depth image"), ("instance", "instance mask")):
                 if not (scene / folder / f"{stem}.png").is_file():
                     report.add(f"missing {kind}", scene / folder / f"{stem}.png")
+                elif folder == "depth":
+                    depth = scene / folder / f"{stem}.png"
+                    try:
+                        check_depth_png(depth)
+                    except DataError as error:
+                        report.add("unsupported depth image", depth, _detail(error))
             label = scene / "labels" / f"{stem}_label.pkl"
             if not label.is_file():
                 report.add("missing label pickle", label)
@@ -309,3 +324,8 @@ class HouseCat6D(DatasetReader):
                 models.update(inst.model_id for inst in instances)
             except UserError as error:
                 report.add("bad label pickle", label, str(error))
+
+
+def _detail(error: DataError) -> str:
+    """The message of a file's error without its leading ``<file>: ``."""
+    return str(error).split(": ", 1)[-1]

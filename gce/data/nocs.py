@@ -55,7 +55,13 @@ from gce import safe_pickle
 from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
 from gce.data.models import load_mesh
 from gce.data.reader import DatasetReader
-from gce.data.records import CheckReport, FrameRecord, InstanceLabel, layout_error
+from gce.data.records import (
+    CheckReport,
+    FrameRecord,
+    InstanceLabel,
+    check_depth_png,
+    layout_error,
+)
 from gce.errors import DataError, UserError
 from gce.geometry.camera import Intrinsics
 
@@ -470,9 +476,19 @@ class NOCS(DatasetReader):
                 ):
                     if not path.is_file():
                         report.add(f"missing {kind}", path)
+                    elif kind == "depth image":
+                        try:
+                            check_depth_png(path)
+                        except DataError as error:
+                            report.add("unsupported depth image", path, _detail(error))
                 try:
                     self.load_labels(record)
                     report.count("objects", len(record.gt or []))
                 except UserError as error:
                     report.add("bad labels", record.key, str(error))
         return report
+
+
+def _detail(error: DataError) -> str:
+    """The message of a file's error without its leading ``<file>: ``."""
+    return str(error).split(": ", 1)[-1]

@@ -22,7 +22,10 @@ from gce.geometry.camera import Intrinsics
 __all__ = [
     "FrameRecord",
     "InstanceLabel",
+    "check_depth_png",
+    "check_intrinsics",
     "check_intrinsics_fit",
+    "decode_depth_mm",
     "layout_error",
     "read_depth_mm",
     "read_extra",
@@ -114,16 +117,58 @@ def layout_error(expected: Path | str, what: str, fmt: str) -> DataError:
     )
 
 
-def check_intrinsics_fit(intrinsics: Intrinsics, shape: tuple[int, ...], where: str) -> None:
-    """Refuse intrinsics whose principal point lies outside an ``(H, W)`` image.
+FIELD_OF_VIEW_DEGREES = (1.0, 170.0)
+"""The fields of view a pinhole camera of gce's inputs may have (per image axis)."""
 
-    Intrinsics of another resolution (a full-size K with resized images, or the reverse)
-    back-project every pixel to the wrong ray without any other symptom.
+
+def check_intrinsics(intrinsics: Intrinsics, where: str) -> None:
+    """Refuse intrinsics that no camera has: a value not finite, or ``fx``/``fy`` not positive.
+
+    Readers call it when they parse intrinsics (``gce data check`` reports it); with the
+    image size known, :func:`check_intrinsics_fit` adds the checks that need it. A zero or NaN
+    focal length otherwise surfaces much later as a non-finite training loss.
 
     Raises:
-        DataError: ``cx`` is not inside ``(0, W)`` or ``cy`` not inside ``(0, H)``.
+        DataError: Naming ``where``, the values, and the fix.
     """
+    values = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy}
+    bad = [name for name, value in values.items() if not np.isfinite(value)]
+    bad += [name for name in ("fx", "fy") if name not in bad and not values[name] > 0]
+    if bad:
+        shown = ", ".join(f"{name} = {value:g}" for name, value in values.items())
+        raise DataError(
+            f"{where}: impossible camera intrinsics ({shown}): {', '.join(bad)} must be "
+            "finite, and fx, fy positive focal lengths in pixels. Give the camera matrix K of "
+            "this camera ([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])."
+        )
+
+
+def check_intrinsics_fit(intrinsics: Intrinsics, shape: tuple[int, ...], where: str) -> None:
+    """The one intrinsics sanity check for an ``(H, W)`` image, used by readers and predict.
+
+    :func:`check_intrinsics`, then: the focal lengths give a field of view inside
+    :data:`FIELD_OF_VIEW_DEGREES` (``fx = 1e-9`` would put objects 10^10 m away), and the
+    principal point lies inside the image (intrinsics of another resolution, a full-size K
+    with resized images or the reverse, back-project every pixel to the wrong ray without any
+    other symptom).
+
+    Raises:
+        DataError: Naming ``where``, what is wrong and how to fix it.
+    """
+    check_intrinsics(intrinsics, where)
     height, width = int(shape[0]), int(shape[1])
+    low, high = (np.radians(d) / 2 for d in FIELD_OF_VIEW_DEGREES)
+    for name, focal, size in (("fx", intrinsics.fx, width), ("fy", intrinsics.fy, height)):
+        smallest, largest = size / (2 * np.tan(high)), size / (2 * np.tan(low))
+        if not smallest <= focal <= largest:
+            fov = float(np.degrees(2 * np.arctan(size / (2 * focal))))
+            raise DataError(
+                f"{where}: {name} = {focal:g} pixels gives a {fov:.4g}° field of view over the "
+                f"{size}-pixel image; a camera's lies between {FIELD_OF_VIEW_DEGREES[0]:g}° and "
+                f"{FIELD_OF_VIEW_DEGREES[1]:g}° ({name} between {smallest:.3g} and "
+                f"{largest:.3g}). Check the units of the camera matrix (pixels, not metres or "
+                "normalised) and that it belongs to this image size."
+            )
     if 0.0 < intrinsics.cx < width and 0.0 < intrinsics.cy < height:
         return
     raise DataError(
@@ -149,24 +194,73 @@ def read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
-def read_depth_mm(path: Path) -> np.ndarray:
-    """Read a depth image in millimetres as ``(H, W)`` uint16.
+_DEPTH_FORMATS = (
+    "a single-channel 16-bit PNG in millimetres, or NOCS' 3-channel 8-bit encoded depth (256·G + R)"
+)
 
-    A single-channel 16-bit PNG is returned as is. A 3-channel 8-bit image is NOCS' encoded
-    depth: ``256·G + R`` (OpenCV channels 1 and 2), with 32001 meaning "no depth" (set to 0,
-    as SPD / DPDN / AG-Pose do). The channels are widened first (numpy 2 overflows otherwise).
+
+def _depth_error(path: Path, found: str) -> DataError:
+    ambiguous = (
+        " A 3-channel 16-bit image is ambiguous (millimetres in every channel, or a NOCS "
+        "encoding widened to 16 bits?), so gce does not guess: write the depth as one channel "
+        "(e.g. cv2.imwrite(path, depth_mm.astype(np.uint16)))."
+        if found.startswith("uint16, 3")
+        else ""
+    )
+    return DataError(
+        f"{path}: unsupported depth image ({found}); gce reads {_DEPTH_FORMATS}.{ambiguous}"
+    )
+
+
+def decode_depth_mm(depth: np.ndarray, path: Path) -> np.ndarray:
+    """Decode a depth image as read by ``cv2.IMREAD_UNCHANGED`` into ``(H, W)`` uint16 mm.
+
+    The encoding is chosen by dtype *and* channel count, never by the channel count alone:
+    ``uint16`` with one channel is millimetres; ``uint8`` with 3 channels is NOCS' encoded
+    depth, ``256·G + R`` (OpenCV channels 1 and 2), with 32001 meaning "no depth" (set to 0, as
+    SPD / DPDN / AG-Pose do; the channels are widened first, numpy 2 overflows otherwise).
+    Everything else is refused. This deviates from the NOCS loader (``load_depth`` in NOCS
+    ``utils.py``), which decodes *any* 3-channel image as the 8-bit encoding, so a 3-channel
+    16-bit PNG gave depths off by a factor (docs/datasets.md, "Depth images").
+
+    Raises:
+        DataError: Another dtype or channel count, naming the file and what was found.
     """
-    depth = _imread(path, cv2.IMREAD_UNCHANGED)
-    if depth.ndim == 3:
+    channels = 1 if depth.ndim == 2 else depth.shape[2]
+    if depth.dtype == np.uint16 and channels == 1:
+        return depth.reshape(depth.shape[:2])
+    if depth.dtype == np.uint8 and channels == 3:
         depth16 = depth[:, :, 1].astype(np.int32) * 256 + depth[:, :, 2].astype(np.int32)
         depth16[depth16 == 32001] = 0
         return depth16.astype(np.uint16)
-    if depth.ndim == 2 and depth.dtype == np.uint16:
-        return depth
-    raise DataError(
-        f"{path}: unsupported depth image ({depth.dtype}, shape {depth.shape}); expected a "
-        "single-channel uint16 PNG in millimetres or a NOCS 3-channel encoded depth."
-    )
+    raise _depth_error(path, f"{depth.dtype}, {channels} channel(s), shape {depth.shape}")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # IHDR colour type -> channels
+
+
+def check_depth_png(path: Path) -> None:
+    """Check a depth PNG's format from its header alone (26 bytes: fast for a whole dataset).
+
+    Raises:
+        DataError: Not a PNG, or a bit depth / channel count :func:`decode_depth_mm` refuses.
+    """
+    with path.open("rb") as handle:
+        header = handle.read(26)
+    if len(header) < 26 or not header.startswith(_PNG_SIGNATURE) or header[12:16] != b"IHDR":
+        raise DataError(f"{path}: not a PNG file; gce reads {_DEPTH_FORMATS}.")
+    bits, colour = header[24], header[25]
+    channels = _PNG_CHANNELS.get(colour, 0)
+    if colour == 3:
+        raise _depth_error(path, "a palette PNG")
+    if (bits, channels) not in ((16, 1), (8, 3)):
+        raise _depth_error(path, f"uint{bits}, {channels} channel(s)")
+
+
+def read_depth_mm(path: Path) -> np.ndarray:
+    """Read a depth image in millimetres as ``(H, W)`` uint16 (see :func:`decode_depth_mm`)."""
+    return decode_depth_mm(_imread(path, cv2.IMREAD_UNCHANGED), path)
 
 
 def read_mask(path: Path) -> np.ndarray:

@@ -66,6 +66,11 @@ def masks_to_stack(
         if masks.shape != shape:
             raise UserError(f"{where}: the instance map is {masks.shape}, the frame is {shape}.")
         ids = sorted(int(i) for i in labels)
+        if ids and ids[0] <= 0:
+            raise UserError(
+                f"{where}: instance id {ids[0]} is labelled {labels[ids[0]]!r}, but id 0 is the "
+                "background of an instance map (and ids are positive); object ids start at 1."
+            )
         layers = [masks == i for i in ids]
         names = [str(labels[i]) for i in ids]
     else:
@@ -91,19 +96,23 @@ def masks_to_stack(
 
 
 def _intrinsics(K: Any, where: str) -> Any:
+    from gce.data.records import check_intrinsics
     from gce.geometry.camera import Intrinsics
 
     if isinstance(K, Intrinsics):
-        return K
-    k = np.asarray(K, dtype=np.float64)
-    if k.shape == (4,):
-        return Intrinsics(*map(float, k))
-    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise UserError(
-            f"{where}: the camera matrix must be a finite 3×3 K with positive fx, fy (or "
-            f"fx fy cx cy), got shape {k.shape}."
-        )
-    return Intrinsics.from_matrix(k)
+        intrinsics = K
+    else:
+        k = np.asarray(K, dtype=np.float64)
+        if k.shape == (4,):
+            intrinsics = Intrinsics(*map(float, k))
+        elif k.shape == (3, 3):
+            intrinsics = Intrinsics.from_matrix(k)
+        else:
+            raise UserError(
+                f"{where}: the camera matrix must be a 3×3 K (or fx fy cx cy), got shape {k.shape}."
+            )
+    check_intrinsics(intrinsics, where)
+    return intrinsics
 
 
 def depth_to_mm(depth: np.ndarray, depth_scale: float = 1000.0, where: str = "depth") -> np.ndarray:
