@@ -126,7 +126,8 @@ def test_iou_is_strict_and_pose_thresholds_are_inclusive():
     np.testing.assert_array_equal(m.pose_tp[:, 0], [True, False, False])
 
 
-def test_nan_pose_errors_pass_the_threshold_tests_as_in_the_reference():
+def test_nan_pose_errors_are_never_a_hit_unlike_the_reference():
+    """The reference skips a pair when ``error > threshold``, so NaN passed; gce tests ``<=``."""
     block = matching.Block(
         image=0,
         class_id=1,
@@ -138,7 +139,7 @@ def test_nan_pose_errors_pass_the_threshold_tests_as_in_the_reference():
         errors=np.array([[[np.nan, 1.0]]]),
     )
     (m,) = matching.match_blocks([block], 1, "legacy", [0.1], [(5.0, 2.0)])
-    assert m.pose_tp[0, 0]
+    assert m.iou_tp[0, 0] and not m.pose_tp[0, 0]
 
 
 def test_predictions_without_gt_give_nan_and_json_null():
