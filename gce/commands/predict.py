@@ -227,6 +227,7 @@ def _read_frame(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Read and check one frame's colour and depth images against each other and ``K``."""
     from gce.data.records import check_intrinsics_fit, read_rgb
+    from gce.delivery.predict import depth_to_mm
     from gce.geometry.camera import Intrinsics
 
     rgb = read_rgb(rgb_path)
@@ -234,6 +235,7 @@ def _read_frame(
     shape = rgb.shape[:2]
     _check_size(shape, rgb_path, depth_path, depth)
     check_intrinsics_fit(Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})")
+    depth_to_mm(depth, args.depth_scale, str(depth_path))  # units and scale, as predict reads them
     if not (np.nan_to_num(depth) > 0).any():
         raise UserError(
             f"{depth_path}: every depth value is zero or not a number; this frame has no "

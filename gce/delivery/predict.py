@@ -115,16 +115,34 @@ def _intrinsics(K: Any, where: str) -> Any:
     return intrinsics
 
 
+FLOAT_DEPTH_MAX_METRES = 20.0
+"""A float depth whose median exceeds this is not in metres (millimetres, most likely)."""
+
+
 def depth_to_mm(depth: np.ndarray, depth_scale: float = 1000.0, where: str = "depth") -> np.ndarray:
     """Depth in millimetres (float32) from integer units (``depth_scale`` per metre) or metres.
 
     Raises:
-        UserError: The depth is not 2-D or has no valid (> 0) value.
+        UserError: The depth is not 2-D, has no valid (> 0) value, the scale is not positive,
+            or a float depth is not in metres (its median beyond 20 m).
     """
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise UserError(f"{where}: depth must be an (H, W) image, got shape {depth.shape}.")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise UserError(
+            f"{where}: the depth scale must be a positive number of depth units per metre "
+            f"(1000 for millimetres), got {depth_scale}."
+        )
     if np.issubdtype(depth.dtype, np.floating):
+        valid = depth[np.isfinite(depth) & (depth > 0)]
+        if valid.size and float(np.median(valid)) > FLOAT_DEPTH_MAX_METRES:
+            raise UserError(
+                f"{where}: a float depth is read as metres, but its median is "
+                f"{float(np.median(valid)):g} m, beyond the {FLOAT_DEPTH_MAX_METRES:g} m any "
+                "RGB-D camera measures: it looks like millimetres. Divide it by 1000, or save it "
+                "as a uint16 PNG in millimetres."
+            )
         mm = depth.astype(np.float32) * np.float32(1000.0)  # float input is metres
     elif depth_scale == 1000.0:
         mm = depth.astype(np.float32)

@@ -233,3 +233,29 @@ def test_readers_refuse_impossible_intrinsics(
 
     with pytest.raises(DataError, match="fx must be finite, and fx, fy positive"):
         read_intrinsics(path)
+
+
+@pytest.mark.parametrize(
+    ("depth_scale", "metres_file", "message"),
+    [
+        pytest.param("0", False, "the depth scale must be a positive number", id="scale 0"),
+        pytest.param("-1000", False, "the depth scale must be a positive number", id="negative"),
+        pytest.param("1000", True, "it looks like millimetres", id="float depth in mm"),
+    ],
+)
+def test_predict_refuses_depth_units_it_would_misread(
+    dataset: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    depth_scale: str,
+    metres_file: bool,
+    message: str,
+) -> None:
+    depth = str(_frame(dataset, "depth"))
+    if metres_file:  # millimetres saved as float: read as metres they would be 600 m away
+        depth = str(tmp_path / "depth.npy")
+        millimetres = cv2.imread(str(_frame(dataset, "depth")), cv2.IMREAD_UNCHANGED)
+        np.save(depth, millimetres.astype(np.float32))
+    argv = _predict(dataset, tmp_path, depth=depth, **{"depth-scale": depth_scale})
+    assert main(argv) == 2
+    assert message in " ".join(capsys.readouterr().err.split())
