@@ -235,13 +235,13 @@ def _read_frame(
     shape = rgb.shape[:2]
     _check_size(shape, rgb_path, depth_path, depth)
     check_intrinsics_fit(Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})")
-    depth_to_mm(depth, args.depth_scale, str(depth_path))  # units and scale, as predict reads them
     if not (np.nan_to_num(depth) > 0).any():
         raise UserError(
             f"{depth_path}: every depth value is zero or not a number; this frame has no "
             "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
             "--depth-scale, or a float .npy in metres)."
         )
+    depth_to_mm(depth, args.depth_scale, str(depth_path))  # units and scale, as predict reads them
     return rgb, depth
 
 
