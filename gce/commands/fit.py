@@ -1,4 +1,4 @@
-"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--no-wait]``.
+"""``gce fit RECIPE [key=value ...] [--stage NAME] [--force] [--resume] [--verify] [--no-wait]``.
 
 Runs the recipe's stages in order (paper §3: shape_stage1 -> prototypes -> shape_stage2 ->
 pose), skipping every stage whose artifact is already in the store.
@@ -51,6 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fail (exit 2) instead of waiting when another process trains the same artifact",
     )
     parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="check the sha256 of every file of every reused artifact (sizes are always "
+        "checked, contents on an artifact's first reuse)",
+    )
+    parser.add_argument(
         "--print-config", action="store_true", help="print the resolved recipe and exit"
     )
 
@@ -64,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True, highlight=False, markup=False)
     try:
         with stop_on_signals():
-            pipeline = Pipeline(loaded, log=console.print)
+            pipeline = Pipeline(loaded, log=console.print, verify=args.verify)
             results = pipeline.run(
                 args.stage, args.force, resume=args.resume, wait=not args.no_wait
             )
@@ -109,9 +115,15 @@ def interrupt_message(
             f"Its artifact was not written; the last epoch-boundary checkpoint is {checkpoint}. "
             f"`{command}` continues from it"
         )
-    else:
+    elif not interrupted.completed_epochs:
         saved = (
             "Its artifact was not written and no epoch had finished, so there is no "
             f"checkpoint yet. `{command}` starts the stage again"
+        )
+    else:  # epochs finished but their checkpoint is gone (deleted, or checkpoints were off)
+        saved = (
+            f"Its artifact was not written and {checkpoint or 'the run directory'} does not "
+            f"exist, so the finished epochs cannot be continued. `{command}` starts the stage "
+            "again"
         )
     return f"{where}. {saved} (finished stages are reused)."

@@ -50,6 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="depth units per metre of integer depth images (default 1000: millimetres)",
     )
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out folder another verb or you filled",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--dinov2-weights", help="local DINOv2 weights file the model references")
     parser.add_argument("--seed", type=int, default=0, help="seed of the point choice")
@@ -83,8 +88,10 @@ def read_intrinsics(path: str | Path) -> np.ndarray:
             f"{path}: found {len(values)} numbers; expected a 3×3 matrix (9 numbers) or "
             "'fx fy cx cy' (4 numbers)."
         )
-    if not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise UserError(f"{path}: fx and fy must be positive finite numbers, got K = {k.tolist()}.")
+    from gce.data.records import check_intrinsics
+    from gce.geometry.camera import Intrinsics
+
+    check_intrinsics(Intrinsics.from_matrix(k), str(path))
     return k
 
 
@@ -96,12 +103,23 @@ def parse_labels(text: str | None) -> dict[int, str]:
     """
     if not text:
         raise UserError("--instances needs --labels ID:CATEGORY[,ID:CATEGORY...], e.g. 1:cup.")
-    labels = {}
+    labels: dict[int, str] = {}
     for item in text.split(","):
         key, sep, name = item.strip().partition(":")
         if not sep or not key.strip().isdigit() or not name.strip():
             raise UserError(f"--labels: {item!r} is not ID:CATEGORY (e.g. 1:cup,2:bottle).")
-        labels[int(key)] = name.strip()
+        index = int(key)
+        if index == 0:
+            raise UserError(
+                f"--labels: {item!r} labels id 0, which is the background of an instance mask "
+                "(every pixel without an object); object ids start at 1."
+            )
+        if index in labels:
+            raise UserError(
+                f"--labels: id {index} is labelled twice ({labels[index]!r} and {name.strip()!r}); "
+                "give each instance id one category."
+            )
+        labels[index] = name.strip()
     return labels
 
 
@@ -183,10 +201,7 @@ def _as_json(prediction: dict[str, Any]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Predict every frame; write ``poses.json`` and ``overlay.png`` per frame."""
-    from gce.data.records import check_intrinsics_fit, read_rgb
     from gce.delivery.predict import load_model
-    from gce.geometry.camera import Intrinsics
-    from gce.viz.overlays import draw_prediction_overlay
 
     if args.mask and not args.category:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")
@@ -195,27 +210,49 @@ def run(args: argparse.Namespace) -> int:
     labels = parse_labels(args.labels) if args.instances else {}
     K = read_intrinsics(args.intrinsics)
     frames = _frames(args)
-    model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
-    names = [args.category] if args.mask else list(labels.values())
-    for name in names:
-        model.category_id(name, "--category" if args.mask else "--labels")
-    out = Path(args.out)
+    _read_frame(args, K, frames[0][1], frames[0][2])  # bad input fails before the model loads
+    from gce.commands.outputs import output_folder
+
+    with output_folder(args.out, "predict", args.force) as out:
+        model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
+        names = [args.category] if args.mask else list(labels.values())
+        for name in names:
+            model.category_id(name, "--category" if args.mask else "--labels")
+        _predict_frames(args, model, frames, labels, K, out)
+    return 0
+
+
+def _read_frame(
+    args: argparse.Namespace, K: np.ndarray, rgb_path: Path, depth_path: Path
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read and check one frame's colour and depth images against each other and ``K``."""
+    from gce.data.records import check_intrinsics_fit, read_rgb
+    from gce.delivery.predict import depth_to_mm
+    from gce.geometry.camera import Intrinsics
+
+    rgb = read_rgb(rgb_path)
+    depth = read_depth(depth_path)
+    shape = rgb.shape[:2]
+    _check_size(shape, rgb_path, depth_path, depth)
+    check_intrinsics_fit(Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})")
+    if not (np.nan_to_num(depth) > 0).any():
+        raise UserError(
+            f"{depth_path}: every depth value is zero or not a number; this frame has no "
+            "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
+            "--depth-scale, or a float .npy in metres)."
+        )
+    depth_to_mm(depth, args.depth_scale, str(depth_path))  # units and scale, as predict reads them
+    return rgb, depth
+
+
+def _predict_frames(args: argparse.Namespace, model, frames, labels, K, out: Path) -> None:
+    from gce.viz.overlays import draw_prediction_overlay
+
     single = not Path(args.rgb).is_dir()
     for stem, rgb_path, depth_path, mask_path in frames:
         absent: list[int] = []
-        rgb = read_rgb(rgb_path)
-        depth = read_depth(depth_path)
+        rgb, depth = _read_frame(args, K, rgb_path, depth_path)
         shape = rgb.shape[:2]
-        _check_size(shape, rgb_path, depth_path, depth)
-        check_intrinsics_fit(
-            Intrinsics.from_matrix(K), shape, f"{args.intrinsics} (for {rgb_path})"
-        )
-        if not (np.nan_to_num(depth) > 0).any():
-            raise UserError(
-                f"{depth_path}: every depth value is zero or not a number; this frame has no "
-                "depth to lift the objects into 3D (give a 16-bit PNG in millimetres, set "
-                "--depth-scale, or a float .npy in metres)."
-            )
         masks: list[np.ndarray] | np.ndarray
         categories: list[str] | dict[int, str]
         if args.mask:
@@ -256,4 +293,3 @@ def run(args: argparse.Namespace) -> int:
         cv2.imwrite(str(target / "overlay.png"), overlay[:, :, ::-1])
         note = f" (labelled ids not in this frame: {absent})" if absent else ""
         sys.stderr.write(f"{stem}: {len(predictions)} object(s) -> {target / 'poses.json'}{note}\n")
-    return 0

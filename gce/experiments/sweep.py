@@ -69,6 +69,7 @@ from gce.experiments.launch import (
 )
 from gce.pipeline import naming
 from gce.pipeline.lock import FileLock, Holder, LockHeldError, artifact_lock
+from gce.pipeline.manifest import DamagedArtifactError
 from gce.pipeline.runner import RUN_NAME_ENV
 from gce.tasks.interrupt import Interrupted, deferred, stop_on_signals
 
@@ -563,7 +564,10 @@ class Sweep:
             pipeline = self._pipeline(point)
             found: dict[str, dict[str, str]] = {}
             for stage in self.loaded[point.name].recipe.stages:
-                artifact = pipeline.artifact(stage)
+                try:
+                    artifact = pipeline.artifact(stage)
+                except DamagedArtifactError:  # the point runs and reports it with its fix
+                    continue
                 if artifact is not None:
                     found[stage] = {"hash": artifact.hash, "path": str(artifact.path.resolve())}
             return found
@@ -594,7 +598,7 @@ class Sweep:
             pipeline = self._pipeline(point)
             for stage in self.loaded[point.name].recipe.stages:
                 digest = pipeline.artifact_hash(stage)
-                if pipeline.store.get(stage, digest) is not None:
+                if pipeline.store.has(stage, digest):
                     continue
                 found = artifact_lock(pipeline.store.root, stage, digest).live_holder()
                 if found is not None:
@@ -718,7 +722,7 @@ class Sweep:
                     break
                 continue
             store = self._pipeline(point).store
-            if {(s, d) for s, d in needs & busy if store.get(s, d) is None}:
+            if {(s, d) for s, d in needs & busy if not store.has(s, d)}:
                 continue
             locked = self.holder(point)
             if locked is not None:
@@ -847,7 +851,7 @@ class Sweep:
                 return
             store = self._pipeline(point).store
             for stage, digest in needs:
-                target = stored if store.get(stage, digest) is not None else needed
+                target = stored if store.has(stage, digest) else needed
                 target.setdefault(stage, set()).add(digest)
         for stage in self.loaded[pending[0].name].recipe.stages[:-1]:
             train, reuse = len(needed.get(stage, ())), len(stored.get(stage, ()))
