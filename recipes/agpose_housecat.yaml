@@ -6,6 +6,10 @@ description: AG-Pose (DINO) baseline, HouseCat6D
 stages: [pose]                     # the baseline needs no shape stages
 pose:
   observation_tokens: prenorm      # AG-Pose: last block output before the final norm
+  # AG-Pose's FPS picks among tied points as its CUDA kernel's reduction does (the default,
+  # named here because this recipe claims AG-Pose's behaviour); the kernel's near-origin
+  # exclusion stays off (a bug for centred clouds; gce import-agpose turns it on).
+  point_encoder: {name: pointnet2_msg, fps_tie_rule: kernel, exclude_near_origin: false}
   prior: {name: none}              # no global context
   fusion: {name: none, feature_dim: 256}
   loss:

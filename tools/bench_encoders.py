@@ -297,7 +297,9 @@ def network_point_ops(model: PointNet2MSG, xyz: Tensor) -> None:
     """The point ops PointNet2MSG runs, without its MLPs (FPS, gathers, ball queries, 3-NN)."""
     levels, tables = [xyz], []
     for sa in model.SA_modules:
-        idx, table = pointops.farthest_point_sample_with_sq_dist(levels[-1], sa.npoint)
+        idx, table = pointops.farthest_point_sample_with_table(
+            levels[-1], sa.npoint, tie_rule=sa.fps_tie_rule
+        )
         for radius, nsample in zip(sa.radii, sa.nsamples, strict=True):
             pointops.ball_query_from_sq_dist(radius, nsample, table)
         levels.append(pointops.group_points(levels[-1], idx))

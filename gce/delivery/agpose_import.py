@@ -12,7 +12,9 @@ and AG-Pose's switches:
 - ``image_projection_order: sample_first``: bilinear upsampling before the 384 -> 128
   projection, AG-Pose's order of operations (evaluated at the chosen pixels only);
 - point encoder ``pointnet2_msg`` with ``exclude_near_origin: true`` (the CUDA FPS kernel's
-  near-origin exclusion, docs/reference-behaviour.md#fps-near-origin-exclusion) and
+  near-origin exclusion, docs/reference-behaviour.md#fps-near-origin-exclusion),
+  ``fps_tie_rule: kernel`` (the kernel's choice among tied points, which small objects reach
+  once the eligible points run out, docs/reference-behaviour.md#fps-tie-rule) and
   ``layout: conv2d`` (AG-Pose's grouping-first
   arithmetic; ``channels_last`` takes the same weights);
 - GAFA keypoint detach and pose-head NOCS detach (the network's defaults,
@@ -164,7 +166,12 @@ def agpose_pose_section(dataset: str) -> dict[str, Any]:
             "allow_random_init": True,  # the ViT weights come from the checkpoint
         },
         "observation_tokens": "prenorm",
-        "point_encoder": {"name": "pointnet2_msg", "exclude_near_origin": True, "layout": "conv2d"},
+        "point_encoder": {
+            "name": "pointnet2_msg",
+            "exclude_near_origin": True,
+            "fps_tie_rule": "kernel",
+            "layout": "conv2d",
+        },
         "prior": {"name": "none"},
         "fusion": {"name": "none"},
         "network": {"image_projection_order": "sample_first"},

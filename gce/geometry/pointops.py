@@ -1,11 +1,14 @@
 """PointNet++ point operations in pure PyTorch: FPS, ball query, grouping, kNN, 3-NN interpolation.
 
 These replace the ``pointnet2._ext`` CUDA extension that AG-Pose (and most category-level pose
-code) depends on, on any device, with the kernel semantics of
-docs/reference-behaviour.md#point-operations:
+code) depends on, on any device, with the semantics of its kernels (AG-Pose
+``model/pointnet2/_ext_src/src/{sampling,ball_query,interpolate}_gpu.cu``;
+docs/reference-behaviour.md#point-operations):
 
 - farthest point sampling starts at a given index (0 in the kernel), keeps a running minimum of
-  squared distances initialised to 1e10 and takes the argmax each step;
+  squared distances initialised to 1e10 and takes the maximum each step, ties resolved as the
+  kernel's thread-parallel reduction resolves them (*FPS tie rule* below,
+  docs/reference-behaviour.md#fps-tie-rule);
 - ball query keeps, in index order, the first ``nsample`` points with ``d² < r²`` (strict), and
   pads unfilled slots with the first index found (0 if none);
 - 3-NN returns the three smallest squared distances in ascending order, earlier indices winning
@@ -19,19 +22,44 @@ a plain Python loop over the points. One distance table serves a whole PointNet+
 centre to every point, which are exactly the tables :func:`ball_query_from_sq_dist` and the
 feature propagation's 3-NN need (the formula is symmetric bit for bit).
 
+FPS tie rule
+------------
+Among points tied at the largest running minimum, ``furthest_point_sampling_kernel``
+(``sampling_gpu.cu``) does not take the lowest index: each of its ``T`` threads (the largest
+power of two ``<= N``, at most 512; ``opt_n_threads`` of ``cuda_utils.h``) keeps the first strict
+maximum of its points ``k = t, t + T, ...``, and the shared-memory halving (``__update``, strict
+``v2 > v1``) keeps the lower slot on ties, so the winner is the point whose slot ``k mod T`` has
+the smallest bit-reversed value, then the smallest ``k div T``. Ties happen whenever the
+eligible points run out before ``npoint`` samples (small objects under the near-origin exclusion,
+clouds with fewer distinct points than samples), and then move every later centre
+(docs/reference-behaviour.md#fps-tie-rule). ``tie_rule="kernel"`` (the default) permutes the
+points once into that order of precedence and runs the plain argmax loop (``argmax`` returns the
+first maximum), so nothing is added per step; the distance table stays in that column order
+(:class:`DistanceTable`), which ball query and 3-NN read with the points' own indices as keys.
+``tie_rule="lowest_index"`` is the plain argmax on the original order.
+
 Everything is batched and vectorised; the only Python loop is FPS's sequential steps.
 """
 
 from __future__ import annotations
 
+import functools
+from typing import Literal, NamedTuple
+
 import torch
 from torch import Tensor
 
 __all__ = [
+    "FPS_TIE_RULES",
+    "DistanceTable",
+    "FpsTieRule",
     "ball_query",
     "ball_query_from_sq_dist",
     "farthest_point_sample",
     "farthest_point_sample_with_sq_dist",
+    "farthest_point_sample_with_table",
+    "fps_kernel_order",
+    "fps_kernel_threads",
     "group_points",
     "knn",
     "pairwise_sq_dist",
@@ -42,6 +70,15 @@ __all__ = [
 
 _FPS_INIT = 1e10
 """Initial running minimum distance of the FPS kernel."""
+
+FpsTieRule = Literal["kernel", "lowest_index"]
+"""How FPS picks among points tied at the largest distance (see the module docstring)."""
+
+FPS_TIE_RULES: tuple[str, ...] = ("kernel", "lowest_index")
+"""The values of :data:`FpsTieRule`."""
+
+_FPS_MAX_THREADS = 512
+"""``TOTAL_THREADS`` of the pointnet2 extension (``cuda_utils.h``)."""
 
 _NEAR_ORIGIN = 1e-3
 """Squared norm at or below which the VoteNet-era FPS kernel ignores a point."""
@@ -59,6 +96,33 @@ def _check_points(name: str, points: Tensor) -> None:
         raise ValueError(f"{name} must be a (B, N, 3) tensor of points, got {shape}")
     if not points.is_floating_point():
         raise ValueError(f"{name} must be floating point, got {points.dtype}")
+
+
+class DistanceTable(NamedTuple):
+    """Squared distances from FPS samples to every point of their cloud.
+
+    Attributes:
+        values: ``(B, S, N)``; ``values[b, j, p]`` is the squared distance (kernel formula) from
+            sample ``j`` to point ``columns[p]``.
+        columns: ``(N,)`` int64 permutation giving each column's point, or ``None`` when the
+            columns are the points in index order.
+    """
+
+    values: Tensor
+    columns: Tensor | None = None
+
+    def dense(self) -> Tensor:
+        """The table with its columns in point order (a gather of the whole table if permuted)."""
+        if self.columns is None:
+            return self.values
+        out = torch.empty_like(self.values)
+        return out.index_copy_(2, self.columns, self.values)
+
+
+def _table_parts(sq_dist: Tensor | DistanceTable) -> tuple[Tensor, Tensor | None]:
+    if isinstance(sq_dist, DistanceTable):
+        return sq_dist.values, sq_dist.columns
+    return sq_dist, None
 
 
 def pairwise_sq_dist(a: Tensor, b: Tensor) -> Tensor:
@@ -128,17 +192,74 @@ def smallest_k(values: Tensor, k: int, dim: int = -1) -> tuple[Tensor, Tensor]:
     return best.narrow(dim, 0, k), index.narrow(dim, 0, k)
 
 
+def fps_kernel_threads(n: int) -> int:
+    """Threads of the CUDA FPS block for ``n`` points: ``opt_n_threads`` of ``cuda_utils.h``.
+
+    The kernel computes ``1 << int(log(n) / log(2))`` in double precision and caps it at 512;
+    that is the largest power of two ``<= n`` (the tests check the double-precision formula for
+    every ``n`` below 4096; above 1023 both are capped), which is what this returns.
+    """
+    if n < 1:
+        raise ValueError(f"a cloud needs at least one point, got {n}")
+    return min(1 << (n.bit_length() - 1), _FPS_MAX_THREADS)
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel_order(n: int, device: str) -> tuple[Tensor, Tensor]:
+    threads = fps_kernel_threads(n)
+    bits = threads.bit_length() - 1
+    k = torch.arange(n, dtype=torch.long)
+    slot, rank = k % threads, k // threads
+    reversed_slot = torch.zeros_like(slot)
+    for bit in range(bits):
+        reversed_slot |= ((slot >> bit) & 1) << (bits - 1 - bit)
+    key = reversed_slot * (-(-n // threads)) + rank  # unique: rank < ceil(n / threads)
+    order = torch.argsort(key)
+    return order.to(device), torch.argsort(order).to(device)
+
+
+def fps_kernel_order(n: int, device: torch.device | str | None = None) -> Tensor:
+    """The points' order of precedence in the CUDA FPS kernel's tie-breaking.
+
+    Among points tied at the maximum the kernel picks the one that comes first in this order:
+    smallest bit-reversed thread slot ``k mod T``, then smallest ``k div T``, with
+    ``T = fps_kernel_threads(n)`` (module docstring, *FPS tie rule*).
+
+    Args:
+        n: Points per cloud.
+        device: Device of the result (CPU if ``None``).
+
+    Returns:
+        ``(n,)`` int64 permutation: ``order[p]`` is the index of the point of precedence ``p``.
+    """
+    return _kernel_order(n, str(torch.device("cpu" if device is None else device)))[0]
+
+
 @torch.no_grad()
 def _fps(
-    xyz: Tensor, npoint: int, start_index: int, exclude_near_origin: bool, keep_sq_dist: bool
-) -> tuple[Tensor, Tensor | None]:
+    xyz: Tensor,
+    npoint: int,
+    start_index: int,
+    exclude_near_origin: bool,
+    keep_sq_dist: bool,
+    tie_rule: str,
+) -> tuple[Tensor, DistanceTable | None]:
     _check_points("xyz", xyz)
     batch, n, _ = xyz.shape
     if not 1 <= npoint <= n:
         raise ValueError(f"npoint must be in [1, {n}] for clouds of {n} points, got {npoint}")
     if not 0 <= start_index < n:
         raise ValueError(f"start_index must be in [0, {n}), got {start_index}")
-    xt = xyz.detach().transpose(1, 2).contiguous()  # (B, 3, N): rows x, y, z
+    if tie_rule not in FPS_TIE_RULES:
+        raise ValueError(f"tie_rule must be one of {FPS_TIE_RULES}, got {tie_rule!r}")
+    xt = xyz.detach().transpose(1, 2)  # (B, 3, N): rows x, y, z
+    order = None
+    if tie_rule == "kernel" and n > 1:
+        # Points in the kernel's order of precedence: argmax's first maximum is the kernel's.
+        order = _kernel_order(n, str(xt.device))[0]
+        xt = xt.index_select(2, order)
+        start_index = int(_kernel_order(n, "cpu")[1][start_index])  # no device sync
+    xt = xt.contiguous()
     diff = torch.empty_like(xt)
     running = torch.full((batch, 1, n), _FPS_INIT, dtype=xt.dtype, device=xt.device)
     if exclude_near_origin:
@@ -146,7 +267,7 @@ def _fps(
         magnitude = sq[:, 0:1] + sq[:, 1:2] + sq[:, 2:3]
         # The kernel compares the float norm with the double literal 1e-3.
         # -1 stays below every real distance: such points are never updated nor picked, and if
-        # all are excluded every argmax is index 0, as in the kernel.
+        # all are excluded every pick is point 0 (first in both orders), as in the kernel.
         running.masked_fill_(magnitude.double() <= _NEAR_ORIGIN, -1.0)
     sq_dist = xt.new_empty(batch, npoint, n) if keep_sq_dist else None
     d = xt.new_empty(batch, 1, n)
@@ -164,43 +285,81 @@ def _fps(
         torch.minimum(running, d, out=running)
         last = running.argmax(dim=2, keepdim=True)
         picks.append(last)
-    return torch.cat(picks, dim=1).view(batch, npoint), sq_dist
+    idx = torch.cat(picks, dim=1).view(batch, npoint)
+    if order is not None:
+        idx = order[idx]
+    return idx, None if sq_dist is None else DistanceTable(sq_dist, order)
 
 
 def farthest_point_sample(
-    xyz: Tensor, npoint: int, start_index: int = 0, exclude_near_origin: bool = False
+    xyz: Tensor,
+    npoint: int,
+    start_index: int = 0,
+    exclude_near_origin: bool = False,
+    tie_rule: FpsTieRule = "kernel",
 ) -> Tensor:
     """Farthest point sampling with the semantics of the pointnet2 CUDA kernel.
 
     Starts at ``start_index``; each step updates every point's squared distance to the sampled
-    set (initialised to 1e10) with its distance to the last pick and picks the argmax. Among
-    exactly tied distances (duplicate points) the lowest index wins; the CUDA reduction's choice
-    among tied thread slots differs, which only matters for duplicates.
+    set (initialised to 1e10) with its distance to the last pick and picks the maximum. Ties
+    among points at the maximum distance go as in the kernel's reduction (``tie_rule="kernel"``,
+    the default: smallest bit-reversed thread slot, see the module docstring) or to the lowest
+    index (``"lowest_index"``). They occur with duplicate points and whenever the eligible
+    points run out before ``npoint`` samples (then every further pick is a tie at distance 0).
 
     ``exclude_near_origin`` reproduces a VoteNet-era padding test in the kernel that AG-Pose
-    inherits: points with ``x² + y² + z² <= 1e-3`` (within ≈3.16 cm of the origin) are never
-    updated and never picked (the start index excepted; if none is eligible, every pick is
-    index 0). It is **off by default because it is a bug for centred clouds**: AG-Pose centres
-    each object on its centroid, so the points nearest the centre are never centres of any
-    set-abstraction level — for a 3 cm hemisphere ≈85% of the surface. Turn it on only to reuse
-    official AG-Pose checkpoints bit-faithfully.
+    inherits (``if (mag <= 1e-3) continue;`` before the distance update): points with
+    ``x² + y² + z² <= 1e-3`` (within ≈3.16 cm of the origin) are never updated and never picked
+    (the start index excepted; if none is eligible, every pick is index 0). It is **off by
+    default because it is a bug for centred clouds**: AG-Pose centres each object on its
+    centroid, so the points nearest the centre are never centres of any set-abstraction level —
+    for a 3 cm hemisphere ≈85% of the surface. Turn it on only to reuse official AG-Pose
+    checkpoints bit-faithfully.
 
     Args:
         xyz: ``(B, N, 3)`` points.
         npoint: Number of samples, ``1 <= npoint <= N``.
         start_index: Index of the first sample (the kernel uses 0).
         exclude_near_origin: AG-Pose kernel compatibility, see above.
+        tie_rule: ``"kernel"`` or ``"lowest_index"``, see above.
 
     Returns:
         ``(B, npoint)`` int64 indices into ``N``. Not differentiable.
     """
-    return _fps(xyz, npoint, start_index, exclude_near_origin, keep_sq_dist=False)[0]
+    return _fps(xyz, npoint, start_index, exclude_near_origin, False, tie_rule)[0]
+
+
+def farthest_point_sample_with_table(
+    xyz: Tensor,
+    npoint: int,
+    start_index: int = 0,
+    exclude_near_origin: bool = False,
+    tie_rule: FpsTieRule = "kernel",
+) -> tuple[Tensor, DistanceTable]:
+    """:func:`farthest_point_sample` that also returns the distances it computed, as computed.
+
+    Returns:
+        ``(indices (B, npoint) int64, table)``: ``table.values[b, j]`` holds the squared distances
+        from the ``j``-th sample to every point, in the column order ``table.columns`` (the
+        kernel's order of precedence under ``tie_rule="kernel"``). :func:`ball_query_from_sq_dist`
+        and :func:`three_nn` take the table as it is.
+    """
+    idx, table = _fps(xyz, npoint, start_index, exclude_near_origin, True, tie_rule)
+    assert table is not None
+    return idx, table
 
 
 def farthest_point_sample_with_sq_dist(
-    xyz: Tensor, npoint: int, start_index: int = 0, exclude_near_origin: bool = False
+    xyz: Tensor,
+    npoint: int,
+    start_index: int = 0,
+    exclude_near_origin: bool = False,
+    tie_rule: FpsTieRule = "kernel",
 ) -> tuple[Tensor, Tensor]:
     """:func:`farthest_point_sample` that also returns the distances it computed.
+
+    Under ``tie_rule="kernel"`` this gathers the table into point order;
+    :func:`farthest_point_sample_with_table` avoids that.
 
     Returns:
         ``(indices (B, npoint) int64, sq_dist (B, npoint, N))`` where ``sq_dist[b, j]`` holds the
@@ -208,45 +367,52 @@ def farthest_point_sample_with_sq_dist(
         ``pairwise_sq_dist(samples, xyz)``: the input of :func:`ball_query_from_sq_dist`, and
         transposed, of the feature-propagation 3-NN.
     """
-    idx, sq_dist = _fps(xyz, npoint, start_index, exclude_near_origin, keep_sq_dist=True)
-    assert sq_dist is not None
-    return idx, sq_dist
+    idx, table = farthest_point_sample_with_table(
+        xyz, npoint, start_index, exclude_near_origin, tie_rule
+    )
+    return idx, table.dense()
 
 
-def ball_query_from_sq_dist(radius: float, nsample: int, sq_dist: Tensor) -> Tensor:
+def ball_query_from_sq_dist(radius: float, nsample: int, sq_dist: Tensor | DistanceTable) -> Tensor:
     """Ball query on precomputed squared distances (see :func:`ball_query`).
 
     Args:
         radius: Ball radius (squared in float32, as the kernel does).
         nsample: Neighbours per centre.
-        sq_dist: ``(B, S, N)`` squared distances from centres to points.
+        sq_dist: ``(B, S, N)`` squared distances from centres to points, or a
+            :class:`DistanceTable` (columns in any order; indices are the points' own).
 
     Returns:
         ``(B, S, nsample)`` int64 indices.
     """
+    values, columns = _table_parts(sq_dist)
     if nsample < 1:
         raise ValueError(f"nsample must be >= 1, got {nsample}")
     if radius <= 0:
         raise ValueError(f"radius must be > 0, got {radius}")
-    if sq_dist.ndim != 3:
-        raise ValueError(f"sq_dist must be (B, S, N), got {tuple(sq_dist.shape)}")
-    batch, centres, n = sq_dist.shape
-    radius2 = torch.tensor(radius, dtype=torch.float32, device=sq_dist.device).square()
-    inside = (sq_dist < radius2).view(batch * centres, n)
+    if values.ndim != 3:
+        raise ValueError(f"sq_dist must be (B, S, N), got {tuple(values.shape)}")
+    batch, centres, n = values.shape
+    radius2 = torch.tensor(radius, dtype=torch.float32, device=values.device).square()
+    inside = (values < radius2).view(batch * centres, n)
     # The sparse path costs in proportion to the points inside; estimate them on a few rows.
     probe = inside[:: max(1, inside.shape[0] // 256)]
     per_row = int(probe.count_nonzero()) / max(1, probe.shape[0])
     if per_row <= 2 * nsample:
-        idx = _first_inside_sparse(inside, nsample)
+        idx = _first_inside_sparse(inside, nsample, columns)
     else:
-        idx = _first_inside_dense(inside, nsample)
+        idx = _first_inside_dense(inside, nsample, columns)
     return idx.view(batch, centres, nsample)
 
 
-def _first_inside_sparse(inside: Tensor, nsample: int) -> Tensor:
-    """First ``nsample`` True columns per row via ``nonzero`` (row-major, so in index order)."""
-    rows_total = inside.shape[0]
+def _first_inside_sparse(inside: Tensor, nsample: int, columns: Tensor | None) -> Tensor:
+    """First ``nsample`` points inside per row via ``nonzero`` (row-major, so in index order)."""
+    rows_total, n = inside.shape
     rows, cols = inside.nonzero(as_tuple=True)
+    if columns is not None:
+        # Permuted columns: back to point indices, then into (row, index) order.
+        key = torch.sort(rows * n + columns[cols]).values
+        rows, cols = key // n, key % n
     per_row = torch.bincount(rows, minlength=rows_total)
     row_start = per_row.cumsum(0).sub_(per_row)
     rank = torch.arange(rows.numel(), device=inside.device).sub_(row_start[rows])
@@ -259,10 +425,13 @@ def _first_inside_sparse(inside: Tensor, nsample: int) -> Tensor:
     return torch.where(idx < 0, first, idx)
 
 
-def _first_inside_dense(inside: Tensor, nsample: int) -> Tensor:
-    """First ``nsample`` True columns per row via ``topk`` on index keys."""
+def _first_inside_dense(inside: Tensor, nsample: int, columns: Tensor | None) -> Tensor:
+    """First ``nsample`` points inside per row via ``topk`` on index keys."""
     n = inside.shape[-1]
-    order = torch.arange(n, dtype=torch.int32, device=inside.device)
+    if columns is None:
+        order = torch.arange(n, dtype=torch.int32, device=inside.device)
+    else:
+        order = columns.to(torch.int32)
     # Inside points keep their index as key, others get n: the smallest keys are the first
     # points inside, in index order (the keys are unique, so topk's tie order is irrelevant).
     key = torch.where(inside, order, n)
@@ -336,7 +505,7 @@ def knn(query: Tensor, reference: Tensor, k: int) -> tuple[Tensor, Tensor]:
 
 
 def three_nn(
-    unknown: Tensor, known: Tensor, sq_dist: Tensor | None = None
+    unknown: Tensor, known: Tensor, sq_dist: Tensor | DistanceTable | None = None
 ) -> tuple[Tensor, Tensor]:
     """The three nearest known points of each unknown point (pointnet2 ``three_nn``).
 
@@ -345,7 +514,9 @@ def three_nn(
         known: ``(B, m, 3)``, ``m >= 3``.
         sq_dist: Optional precomputed ``(B, m, n)`` squared distances from each known to each
             unknown point (kernel formula), e.g. the table of
-            :func:`farthest_point_sample_with_sq_dist` when ``known`` are samples of ``unknown``.
+            :func:`farthest_point_sample_with_sq_dist` when ``known`` are samples of ``unknown``,
+            or the :class:`DistanceTable` of :func:`farthest_point_sample_with_table` (its
+            columns are the unknown points, in any order).
 
     Returns:
         ``(dist (B, n, 3), idx (B, n, 3) int64)``: Euclidean distances, ascending, earlier
@@ -360,17 +531,24 @@ def three_nn(
         if sq_dist is None:
             sq, idx = smallest_k(pairwise_sq_dist(unknown, known), 3)
         else:
-            if tuple(sq_dist.shape) != (batch, m, n):
+            values, columns = _table_parts(sq_dist)
+            if tuple(values.shape) != (batch, m, n):
                 raise ValueError(
-                    f"sq_dist must be (B, m, n) = {(batch, m, n)}, got {tuple(sq_dist.shape)}"
+                    f"sq_dist must be (B, m, n) = {(batch, m, n)}, got {tuple(values.shape)}"
                 )
-            sq, idx = smallest_k(sq_dist, 3, dim=1)
+            sq, idx = smallest_k(values, 3, dim=1)
             sq, idx = sq.transpose(1, 2), idx.transpose(1, 2)
+            if columns is not None:  # rows back to the unknown points' order (3 per point)
+                sq = torch.empty_like(sq).index_copy_(1, columns, sq)
+                idx = torch.empty_like(idx).index_copy_(1, columns, idx)
         return sq.sqrt(), idx
 
 
 def three_nn_interpolate(
-    unknown: Tensor, known: Tensor, known_features: Tensor, sq_dist: Tensor | None = None
+    unknown: Tensor,
+    known: Tensor,
+    known_features: Tensor,
+    sq_dist: Tensor | DistanceTable | None = None,
 ) -> Tensor:
     """Inverse-distance interpolation from the 3 nearest known points (PointnetFPModule).
 
@@ -382,7 +560,8 @@ def three_nn_interpolate(
         unknown: ``(B, n, 3)`` points to interpolate at.
         known: ``(B, m, 3)`` points carrying features, ``m >= 3``.
         known_features: ``(B, m, C)``.
-        sq_dist: Optional precomputed ``(B, m, n)`` squared distances (see :func:`three_nn`).
+        sq_dist: Optional precomputed ``(B, m, n)`` squared distances or
+            :class:`DistanceTable` (see :func:`three_nn`).
 
     Returns:
         ``(B, n, C)``.

@@ -266,6 +266,8 @@ def test_agpose_switches_are_set(imported) -> None:
     network, section = imported
     assert network.observation_tokens == "prenorm"
     assert network.point_encoder.config.exclude_near_origin is True
+    assert network.point_encoder.config.fps_tie_rule == "kernel"
+    assert {sa.fps_tie_rule for sa in network.point_encoder.SA_modules} == {"kernel"}
     assert network.feature_mlp.order == "sample_first"
     assert network.GAFA.config.detach_keypoints and network.estimator.config.detach_nocs
     assert network.nocs_predictor.config.num_categories == 10
@@ -372,6 +374,7 @@ def test_verb_writes_a_weights_only_file_that_rebuilds_the_network(
     assert payload["format"] == FORMAT and payload["version"] == 1
     assert payload["dataset"] == "housecat6d" and payload["num_categories"] == 10
     assert payload["network_config"]["point_encoder"]["exclude_near_origin"] is True
+    assert payload["network_config"]["point_encoder"]["fps_tie_rule"] == "kernel"
     rebuilt, info = load_import(out)
     assert info["network_config"] == imported[1]
     expected = imported[0].state_dict()

@@ -1,4 +1,9 @@
-"""Point ops against simple loops transcribing the pointnet2 kernels (AG-Pose)."""
+"""Point ops against simple loops transcribing the pointnet2 kernels.
+
+The loops follow AG-Pose ``model/pointnet2/_ext_src/src/{sampling,ball_query,interpolate}_gpu.cu``;
+:func:`ref_fps_kernel` transcribes ``furthest_point_sampling_kernel`` thread by thread, with its
+block size (``opt_n_threads`` of ``cuda_utils.h``) and its shared-memory tree reduction.
+"""
 
 from __future__ import annotations
 
@@ -35,6 +40,45 @@ def ref_fps(points: np.ndarray, npoint: int, start: int = 0, exclude: bool = Fal
             if d2 > best:
                 best, besti = d2, k
         old = besti
+        picks.append(old)
+    return picks
+
+
+def ref_opt_n_threads(work_size: int) -> int:
+    """``opt_n_threads`` of ``cuda_utils.h``: the power of two from a double-precision log."""
+    pow_2 = int(math.log(float(work_size)) / math.log(2.0))
+    return max(min(1 << pow_2, 512), 1)
+
+
+def ref_fps_kernel(points: np.ndarray, npoint: int, exclude: bool = False) -> list[int]:
+    """``furthest_point_sampling_kernel``: every thread's strided scan, then the tree reduction."""
+    n = len(points)
+    block = ref_opt_n_threads(n)
+    temp = [F32(1e10)] * n
+    mag = [F32(F32(F32(x[0] * x[0]) + F32(x[1] * x[1])) + F32(x[2] * x[2])) for x in points]
+    old, picks = 0, [0]
+    for _ in range(1, npoint):
+        dists, dists_i = [], []
+        for tid in range(block):
+            best, besti = F32(-1), 0
+            for k in range(tid, n, block):
+                if exclude and float(mag[k]) <= 1e-3:
+                    continue
+                d2 = min(_sq(points[k], points[old]), temp[k])
+                temp[k] = d2
+                besti = k if d2 > best else besti
+                best = d2 if d2 > best else best
+            dists.append(best)
+            dists_i.append(besti)
+        stride = block // 2
+        while stride >= 1:
+            for tid in range(stride):  # __update(dists, dists_i, tid, tid + stride)
+                v1, v2 = dists[tid], dists[tid + stride]
+                i1, i2 = dists_i[tid], dists_i[tid + stride]
+                dists[tid] = max(v1, v2)
+                dists_i[tid] = i2 if v2 > v1 else i1
+            stride //= 2
+        old = dists_i[0]
         picks.append(old)
     return picks
 
@@ -128,9 +172,122 @@ def test_fps_all_points_excluded_gives_index_zero() -> None:
     assert P.farthest_point_sample(xyz, 5, exclude_near_origin=True).tolist() == [[0] * 5]
 
 
-def test_fps_duplicate_points_tie_to_lowest_index() -> None:
+def test_fps_duplicate_points_tie_rules() -> None:
     xyz = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 1, 0]]])
-    assert P.farthest_point_sample(xyz, 3).tolist() == [[0, 1, 3]]
+    # 4 points, 4 threads: slots 1 and 2 tie; bit-reversed 1 -> 2, 2 -> 1, so point 2 wins.
+    assert P.farthest_point_sample(xyz, 3).tolist() == [[0, 2, 3]]
+    assert P.farthest_point_sample(xyz, 3, tie_rule="lowest_index").tolist() == [[0, 1, 3]]
+
+
+def _hand_worked_cloud() -> torch.Tensor:
+    """12 points: 0, 1 and 4 on the unit axes, the others within 3 cm of the origin."""
+    g = torch.Generator().manual_seed(20)
+    xyz = (torch.rand(1, 12, 3, generator=g) - 0.5) * 0.03
+    xyz[0, 0], xyz[0, 1], xyz[0, 4] = torch.eye(3)
+    return xyz
+
+
+def test_fps_hand_worked_tie_case() -> None:
+    # N = 12 runs 8 threads. After point 0, points 1 and 4 tie (d² = 2); slot 4 bit-reversed is
+    # 001 and slot 1 is 100, so the kernel takes 4, then 1, then (all eligible points at 0) 0.
+    xyz = _hand_worked_cloud()
+    assert ref_fps_kernel(xyz[0].numpy(), 4, exclude=True) == [0, 4, 1, 0]
+    assert P.farthest_point_sample(xyz, 4, exclude_near_origin=True).tolist() == [[0, 4, 1, 0]]
+    lowest = P.farthest_point_sample(xyz, 4, exclude_near_origin=True, tie_rule="lowest_index")
+    assert lowest.tolist() == [[0, 1, 4, 0]]
+    assert ref_fps(xyz[0].numpy(), 4, exclude=True) == [0, 1, 4, 0]
+
+
+def _small_object(n: int, eligible: int, seed: int) -> torch.Tensor:
+    """A centred cloud with only ``eligible`` points beyond the 3.16 cm exclusion radius.
+
+    Point 0 (the start) is near the origin: were it eligible, it would win every tie at
+    distance 0 under both rules (slot 0 comes first in both orders).
+    """
+    g = torch.Generator().manual_seed(seed)
+    direction = torch.nn.functional.normalize(torch.randn(1, n, 3, generator=g), dim=-1)
+    radius = torch.rand(1, n, 1, generator=g) * 0.03
+    far = 1 + torch.randperm(n - 1, generator=g)[:eligible]
+    radius[0, far] = 0.04 + torch.rand(eligible, 1, generator=g) * 0.05
+    return direction * radius
+
+
+def _few_distinct(n: int, distinct: int, seed: int) -> torch.Tensor:
+    """``n`` points that repeat ``distinct`` locations (padding by repetition)."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.randn(1, distinct, 3, generator=g) * 0.1
+    return base[:, torch.randint(0, distinct, (n,), generator=g)]
+
+
+@pytest.mark.parametrize(
+    "n",
+    [
+        12,  # the hand-worked size, 8 threads
+        31,  # just below a power of two (16 threads)
+        32,  # equal to a power of two (32 threads)
+        33,  # just above (32 threads, one point in a second round)
+        100,
+        512,  # the thread cap exactly
+        700,  # above the cap: 512 threads, some threads scan two points
+    ],
+)
+def test_fps_equals_the_kernel_transcription_on_ties(n: int) -> None:
+    npoint = min(n, 24)
+    # Small object: the eligible points run out, every later pick is a tie at distance 0.
+    small = _small_object(n, eligible=max(2, npoint // 3), seed=n)
+    expected = ref_fps_kernel(small[0].numpy(), npoint, exclude=True)
+    got = P.farthest_point_sample(small, npoint, exclude_near_origin=True)
+    assert got[0].tolist() == expected
+    # Fewer distinct points than samples, no exclusion.
+    dup = _few_distinct(n, distinct=max(2, npoint // 2), seed=100 + n)
+    got_idx, table = P.farthest_point_sample_with_sq_dist(dup, npoint)
+    assert got_idx[0].tolist() == ref_fps_kernel(dup[0].numpy(), npoint)
+    assert torch.equal(table, P.pairwise_sq_dist(P.group_points(dup, got_idx), dup))
+    _, permuted = P.farthest_point_sample_with_table(dup, npoint)
+    assert permuted.columns is not None and torch.equal(permuted.dense(), table)
+
+
+@pytest.mark.parametrize("rule", ["kernel", "lowest_index"])
+@pytest.mark.parametrize(("radius", "nsample"), [(0.03, 4), (0.3, 8)])  # sparse, dense path
+def test_consumers_read_the_table_in_its_column_order(rule: str, radius: float, nsample: int):
+    xyz = _cloud(2, 100, seed=23)
+    xyz[:, 60:] = xyz[:, :40]  # duplicates: ties in FPS, ball query and 3-NN
+    idx, table = P.farthest_point_sample_with_table(xyz, 30, tie_rule=rule)
+    assert (table.columns is None) == (rule == "lowest_index")
+    dense = table.dense()
+    centres = P.group_points(xyz, idx)
+    assert torch.equal(dense, P.pairwise_sq_dist(centres, xyz))
+    got = P.ball_query_from_sq_dist(radius, nsample, table)
+    assert torch.equal(got, P.ball_query_from_sq_dist(radius, nsample, dense))
+    for b in range(2):
+        expected = ref_ball_query(xyz[b].numpy(), centres[b].numpy(), radius, nsample)
+        assert got[b].tolist() == expected
+    dist, nn_idx = P.three_nn(xyz, centres, table)
+    dist_ref, idx_ref = P.three_nn(xyz, centres)
+    assert torch.equal(nn_idx, idx_ref) and torch.equal(dist, dist_ref)
+
+
+def test_fps_tie_rules_differ_only_on_ties() -> None:
+    xyz = torch.cat([_cloud(1, 700, seed=21), _small_object(700, 8, seed=23)])
+    kernel = P.farthest_point_sample(xyz, 20, exclude_near_origin=True)
+    lowest = P.farthest_point_sample(xyz, 20, exclude_near_origin=True, tie_rule="lowest_index")
+    assert torch.equal(kernel[0], lowest[0])  # distinct distances: no tie, one answer
+    assert kernel[1].tolist() == ref_fps_kernel(xyz[1].numpy(), 20, exclude=True)
+    assert lowest[1].tolist() == ref_fps(xyz[1].numpy(), 20, exclude=True)
+    assert not torch.equal(kernel[1], lowest[1])
+
+
+def test_fps_kernel_threads_follow_opt_n_threads() -> None:
+    assert [P.fps_kernel_threads(n) for n in range(1, 4096)] == [
+        ref_opt_n_threads(n) for n in range(1, 4096)
+    ]
+
+
+def test_fps_kernel_order_is_bit_reversed_slot_then_round() -> None:
+    # 12 points, 8 threads: slots in bit-reversed order 0, 4, 2, 6, 1, 5, 3, 7; within a slot
+    # the first round (k < 8) comes first.
+    assert P.fps_kernel_order(12).tolist() == [0, 8, 4, 2, 10, 6, 1, 9, 5, 3, 11, 7]
+    assert P.fps_kernel_order(1).tolist() == [0]
 
 
 @pytest.mark.parametrize(("radius", "nsample"), [(0.05, 8), (0.12, 16), (0.5, 32), (0.02, 4)])
@@ -240,6 +397,7 @@ def test_float64_inputs_keep_their_dtype() -> None:
         (lambda: P.knn(torch.zeros(1, 2, 3), torch.zeros(1, 4, 3), 5), "k must be"),
         (lambda: P.three_nn(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3)), "at least 3"),
         (lambda: P.farthest_point_sample(torch.zeros(1, 4, 3, dtype=torch.long), 2), "floating"),
+        (lambda: P.farthest_point_sample(torch.zeros(1, 4, 3), 2, tie_rule="first"), "tie_rule"),
     ],
 )
 def test_bad_inputs_say_what_is_wrong(call, message: str) -> None:

@@ -23,10 +23,10 @@ Parameter and buffer names follow AG-Pose's ``pts_extractor`` (``SA_modules.{i}.
 layer{j}.conv.weight``, ``...normlayer.bn.*``, ``FP_modules.{i}.mlp...``) and 1×1 conv weights
 of shape ``(out, in, 1, 1)`` load as well as ``(out, in)``, so an official checkpoint's
 ``pts_extractor.*`` entries load directly once the prefix is stripped (with
-``exclude_near_origin=True`` to reproduce its FPS).
+``exclude_near_origin=True`` and ``fps_tie_rule="kernel"``, the default, to reproduce its FPS).
 
 One distance table per level serves FPS, both ball queries and the 3-NN of the matching FP
-level (:func:`gce.geometry.pointops.farthest_point_sample_with_sq_dist`).
+level (:func:`gce.geometry.pointops.farthest_point_sample_with_table`).
 """
 
 from __future__ import annotations
@@ -39,8 +39,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gce.geometry.pointops import (
+    FPS_TIE_RULES,
+    DistanceTable,
+    FpsTieRule,
     ball_query_from_sq_dist,
-    farthest_point_sample_with_sq_dist,
+    farthest_point_sample_with_table,
     group_points,
     three_nn_interpolate,
 )
@@ -171,18 +174,23 @@ class _SetAbstractionMSG(nn.Module):
         use_xyz: bool,
         layout: Layout,
         exclude_near_origin: bool,
+        fps_tie_rule: FpsTieRule = "kernel",
     ) -> None:
         super().__init__()
         self.npoint, self.radii, self.nsamples = npoint, radii, nsamples
         self.use_xyz, self.layout, self.exclude_near_origin = use_xyz, layout, exclude_near_origin
+        self.fps_tie_rule = fps_tie_rule
         first = in_channels + (3 if use_xyz else 0)
         self.mlps = nn.ModuleList(_SharedMLP((first, *widths), layout) for widths in mlps)
         self.out_channels = sum(widths[-1] for widths in mlps)
 
-    def forward(self, xyz: Tensor, features: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, xyz: Tensor, features: Tensor | None) -> tuple[Tensor, Tensor, DistanceTable]:
         """Return centres ``(B, S, 3)``, their features ``(B, S, C_out)`` and the distance table."""
-        fps_idx, sq_dist = farthest_point_sample_with_sq_dist(
-            xyz, self.npoint, exclude_near_origin=self.exclude_near_origin
+        fps_idx, sq_dist = farthest_point_sample_with_table(
+            xyz,
+            self.npoint,
+            exclude_near_origin=self.exclude_near_origin,
+            tie_rule=self.fps_tie_rule,
         )
         new_xyz = group_points(xyz, fps_idx)
         outs = []
@@ -243,7 +251,7 @@ class _FeaturePropagation(nn.Module):
         known: Tensor,
         skip: Tensor | None,
         known_features: Tensor,
-        sq_dist: Tensor,
+        sq_dist: DistanceTable,
     ) -> Tensor:
         """Features ``(B, n, C_out)`` at ``unknown`` from ``known`` ones (table ``(B, m, n)``)."""
         if self.layout == "conv2d":
@@ -286,6 +294,11 @@ class PointNet2MSG(PointEncoder):
                 ≈3.16 cm of the origin (a bug for centred clouds, see
                 :func:`gce.geometry.pointops.farthest_point_sample`); only for official
                 AG-Pose checkpoints.
+            fps_tie_rule: How FPS picks among points tied at the largest distance:
+                ``kernel`` (default) as the CUDA kernel's thread reduction does, which AG-Pose
+                checkpoints need; ``lowest_index`` the lowest index, as pure-PyTorch ports do.
+                Ties occur with duplicate points and, with ``exclude_near_origin``, on small
+                objects (see :mod:`gce.geometry.pointops`, *FPS tie rule*).
             layout: ``channels_last`` (fast on CPU) or ``conv2d`` (AG-Pose's arrangement);
                 equal outputs for equal weights.
         """
@@ -308,6 +321,7 @@ class PointNet2MSG(PointEncoder):
         fp_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (256, 256), (256, 256), (512, 512))
         use_xyz: bool = True
         exclude_near_origin: bool = False
+        fps_tie_rule: FpsTieRule = "kernel"
         layout: Layout = "channels_last"
 
         def __post_init__(self) -> None:
@@ -336,6 +350,11 @@ class PointNet2MSG(PointEncoder):
                     problems.append(f"SA level {level}: radii and nsamples must be positive")
                 if any(not widths or min(widths) < 1 for widths in mlps):
                     problems.append(f"SA level {level}: every MLP needs positive widths")
+            if self.fps_tie_rule not in FPS_TIE_RULES:
+                problems.append(
+                    f"fps_tie_rule must be one of {', '.join(FPS_TIE_RULES)}, "
+                    f"got {self.fps_tie_rule!r}"
+                )
             if any(not widths or min(widths) < 1 for widths in self.fp_mlps):
                 problems.append("fp_mlps: every MLP needs positive widths")
             if self.in_features < 0 or (not self.use_xyz and self.in_features == 0):
@@ -373,6 +392,7 @@ class PointNet2MSG(PointEncoder):
                 config.use_xyz,
                 config.layout,
                 config.exclude_near_origin,
+                config.fps_tie_rule,
             )
             self.SA_modules.append(sa)
             channels.append(sa.out_channels)

@@ -8,7 +8,7 @@ from importlib.metadata import entry_points
 import pytest
 import torch
 
-from gce.geometry.pointops import pairwise_sq_dist
+from gce.geometry.pointops import farthest_point_sample, group_points, pairwise_sq_dist
 from gce.models.encoders.pointnet2 import PointNet2MSG
 from gce.testing import check_point_encoder
 
@@ -156,6 +156,26 @@ def test_near_origin_exclusion_flag_reaches_every_level() -> None:
     assert (new_xyz[0, 1:].square().sum(-1) > 1e-3).all()
     default_xyz, _, _ = PointNet2MSG(Config.tiny(npoints=(24, 6))).eval().SA_modules[0](xyz, None)
     assert (default_xyz[0].square().sum(-1) <= 1e-3).any()
+
+
+def test_fps_tie_rule_reaches_every_level() -> None:
+    # A small object: 8 of 64 points beyond the 3.16 cm exclusion, so the first level's 24
+    # samples run out of eligible points and the rest are ties that the two rules resolve apart.
+    g = torch.Generator().manual_seed(3)
+    xyz = torch.nn.functional.normalize(torch.randn(1, 64, 3, generator=g), dim=-1) * 0.02
+    xyz[0, 1:9] *= 3.0
+    outputs = {}
+    for rule in ("kernel", "lowest_index"):
+        config = Config.tiny(npoints=(24, 6), exclude_near_origin=True, fps_tie_rule=rule)
+        model = PointNet2MSG(config).eval()
+        assert {sa.fps_tie_rule for sa in model.SA_modules} == {rule}
+        outputs[rule] = model.SA_modules[0](xyz, None)[0]
+        expected_idx = farthest_point_sample(xyz, 24, exclude_near_origin=True, tie_rule=rule)
+        assert torch.equal(outputs[rule], group_points(xyz, expected_idx))
+    assert not torch.equal(outputs["kernel"], outputs["lowest_index"])
+    assert Config().fps_tie_rule == "kernel"
+    with pytest.raises(ValueError, match="fps_tie_rule must be one of kernel, lowest_index"):
+        Config.tiny(fps_tie_rule="first")
 
 
 def test_radii_act_on_the_input_units() -> None:
