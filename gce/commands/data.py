@@ -42,9 +42,10 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--source",
-        choices=("real", "camera"),
+        choices=("real", "camera", "camera+real"),
         default="real",
-        help="NOCS only: REAL275 (real) or CAMERA25 (camera)",
+        help="NOCS only: REAL275 (real), CAMERA25 (camera) or REAL275 frames with both "
+        "sources' training models (camera+real)",
     )
 
 

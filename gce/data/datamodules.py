@@ -145,6 +145,9 @@ def make_reader(config: DataConfig) -> DatasetReader:
         return NOCS(
             config.root,
             source="real" if config.source == "camera+real" else config.source,
+            # camera+real: the shape stages and the instance table see both sources' training
+            # models (camera_train and real_train), the frames' reader stays REAL's.
+            shape_sources=("camera", "real") if config.source == "camera+real" else None,
             test_masks=config.test_masks,
             mug_frame=config.mug_frame,
             mug_test_labels=config.mug_test_labels,

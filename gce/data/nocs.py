@@ -81,6 +81,9 @@ _SYNSETS = {
     "02946921": 3,
     "03797390": 5,
 }
+_TRAIN_SOURCES = ("camera", "real")
+"""Sources whose ``<source>_train.pkl`` may list training instances."""
+
 _LABEL_KEYS = ("class_ids", "bboxes", "instance_ids", "model_list", "rotations", "translations")
 _DROPPED_MUG = "b9be7cfe653740eb7633a2dd89cec754"
 
@@ -94,6 +97,11 @@ class NOCS(DatasetReader):
         test_masks: ``segmentation`` (shipped Mask R-CNN results) or ``gt``.
         mug_frame: Frame of returned mug poses and clouds: ``spd`` or ``nocs``.
         mug_test_labels: Frame of the test ``_label.pkl`` mug poses: ``nocs`` (DPDN) or ``spd``.
+        shape_sources: Whose training models are the training instances (the shape stages,
+            the prototypes and the instance table): ``("real",)``, ``("camera",)`` or both
+            (``camera+real`` training, AG-Pose's REAL275 setting). Only the ``<source>_train``
+            pickles are read for this, never ``real_test`` or ``camera_val``. Default: the
+            frames' ``source``.
     """
 
     format: ClassVar[str] = "nocs"
@@ -108,10 +116,20 @@ class NOCS(DatasetReader):
         test_masks: Literal["segmentation", "gt"] = "segmentation",
         mug_frame: Literal["spd", "nocs"] = "spd",
         mug_test_labels: Literal["nocs", "spd"] = "nocs",
+        shape_sources: tuple[str, ...] | None = None,
     ) -> None:
         super().__init__(root)
         if source not in ("real", "camera"):
             raise UserError(f"NOCS source must be 'real' or 'camera', got {source!r}.")
+        shape_sources = (source,) if shape_sources is None else tuple(shape_sources)
+        bad = [s for s in shape_sources if s not in _TRAIN_SOURCES]
+        if bad or not shape_sources or len(set(shape_sources)) != len(shape_sources):
+            raise UserError(
+                f"NOCS shape_sources must name 'camera' and/or 'real' once each, got "
+                f"{list(shape_sources)}: the training instances come from camera_train.pkl and "
+                "real_train.pkl only (real_test and camera_val hold evaluation models)."
+            )
+        self.shape_sources = tuple(sorted(shape_sources))
         self.source, self.test_masks = source, test_masks
         self.mug_frame, self.mug_test_labels = mug_frame, mug_test_labels
         self.intrinsics = REAL_INTRINSICS if source == "real" else CAMERA_INTRINSICS
@@ -351,13 +369,24 @@ class NOCS(DatasetReader):
 
     # instances and models ---------------------------------------------------------------
 
+    def training_model_pickles(self) -> list[Path]:
+        """``obj_models/<source>_train.pkl`` of every shape source (never test or val)."""
+        return [self.root / "obj_models" / f"{s}_train.pkl" for s in self.shape_sources]
+
+    def _training_ids(self) -> list[str]:
+        ids: set[str] = set()
+        for path in self.training_model_pickles():
+            if not path.is_file():
+                raise layout_error(path, "the training model pickle", self.format)
+            ids.update(m for m in safe_pickle.load(path) if m != _DROPPED_MUG)
+        return sorted(ids)
+
     def training_instances(self) -> list[tuple[str, int]]:
-        """The models of ``<source>_train.pkl`` (exactly the training instances)."""
-        path = self.root / "obj_models" / f"{self.source}_train.pkl"
-        if not path.is_file():
-            raise layout_error(path, "the training model pickle", self.format)
-        ids = [m for m in safe_pickle.load(path) if m != _DROPPED_MUG]
-        found = [(m, self._model_category(m)) for m in ids]
+        """The models of the ``<source>_train.pkl`` of :attr:`shape_sources`, by category and id.
+
+        ``camera+real`` gets CAMERA's ShapeNet training models and REAL's training scans.
+        """
+        found = [(m, self._model_category(m)) for m in self._training_ids()]
         return sorted(found, key=lambda item: (item[1], item[0]))
 
     def _model_category(self, model_id: str) -> int:
@@ -455,15 +484,35 @@ class NOCS(DatasetReader):
 
     # check ------------------------------------------------------------------------------
 
+    def _check_meshes(self, report: CheckReport) -> None:
+        """Every training instance needs its CAD mesh (the prototypes stage renders them)."""
+        try:
+            ids = self._training_ids()
+        except UserError:
+            return  # the missing pickle is reported already
+        for model_id in ids:
+            report.count("training models")
+            try:
+                self.mesh_path(model_id)
+            except DataError:
+                report.add(
+                    "missing CAD mesh (the prototypes stage renders it)",
+                    self.root / "obj_models",
+                    f"{model_id}: expected real_train/{model_id}.obj or "
+                    f"train/<synset>/{model_id}/model.obj",
+                )
+
     def check(self) -> CheckReport:
         """Validate lists, per-frame files, labels, model pickles and segmentation results."""
         report = CheckReport()
         if not self.root.is_dir():
             report.add("missing dataset root", self.root)
             return report
-        for name in (f"{self.source}_train", "mug_meta"):
-            if not (self.root / "obj_models" / f"{name}.pkl").is_file():
-                report.add("missing model pickle", self.root / "obj_models" / f"{name}.pkl")
+        pickles = [*self.training_model_pickles(), self.root / "obj_models" / "mug_meta.pkl"]
+        for path in pickles:
+            if not path.is_file():
+                report.add("missing model pickle", path)
+        self._check_meshes(report)
         for split in self.splits:
             try:
                 records = self.frames(split)

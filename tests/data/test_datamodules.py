@@ -9,6 +9,7 @@ from gce.data.augment import AugmentConfig
 from gce.data.datamodules import HouseCat6DDataModule, NOCSDataModule, ShapeConfig, ShapeDataModule
 from gce.data.datasets import EpochSampler
 from gce.errors import DataError
+from helpers.dataset_writers.nocs import CAMERA_TRAIN, SPLITS
 
 
 def _config(root, **kw):
@@ -156,6 +157,9 @@ def test_camera_plus_real_batches_keep_the_mix(nocs):
         assert batch["mix_part"].tolist() == [0, 0, 0, 1]
         assert [k.split("/")[0] for k in batch["image_key"]] == ["camera"] * 3 + ["real"]
     assert not torch.equal(batches[0]["points"][3], batches[1]["points"][3])  # distinct draws
+    # The shape stages and the instance table see CAMERA's training models too.
+    ids = {m for m, _ in dm.instances}
+    assert ids == set(CAMERA_TRAIN.values()) | set(SPLITS["train"])
     with pytest.raises(DataError, match="sum"):
         bad = NOCSDataModule(
             NOCSDataModule.Config(root=str(root), source="camera+real", batch_size=5)

@@ -1,16 +1,21 @@
 """The NOCS reader on the REAL275-style fixture (points within 3 mm median of the posed
 1024-point model: depth rounding plus the cloud's ≈3 mm spacing)."""
 
+import shutil
+
 import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from gce.cli import main
+from gce.data.datamodules import DataConfig, make_reader
 from gce.data.datasets import PoseDataset
 from gce.data.nocs import NOCS, REAL_INTRINSICS
 from gce.data.records import read_depth_mm
 from gce.data.sample import SampleConfig
-from gce.errors import DataError
+from gce.errors import DataError, UserError
+from helpers.dataset_writers.nocs import CAMERA_TRAIN, CAMERA_VAL, SPLITS
 
 CONFIG = SampleConfig(num_points=512, fill_depth=False)
 
@@ -83,10 +88,41 @@ def test_training_instances_are_the_training_models(nocs):
     assert NOCS(root).training_instances() == [("bottle_a_norm", 0), ("mug_a_norm", 5)]
 
 
+def test_camera_real_training_instances_are_both_training_pickles_only(nocs):
+    root, _ = nocs
+    reader = make_reader(DataConfig(root=str(root), format="nocs", source="camera+real"))
+    assert reader.source == "real" and reader.shape_sources == ("camera", "real")
+    ids = [m for m, _ in reader.training_instances()]
+    expected = [*CAMERA_TRAIN.values(), *SPLITS["train"]]
+    assert sorted(ids) == sorted(expected)
+    evaluation = set(SPLITS["test"]) | set(CAMERA_VAL.values())  # real_test, camera_val
+    assert evaluation <= set(reader.models()) and not evaluation & set(ids)
+    categories = dict(reader.training_instances())
+    assert categories["c0ffee00bottle"] == 0 and categories["c0ffee00mug"] == 5
+
+
+@pytest.mark.parametrize("sources", [("real", "test"), ("camera", "val"), (), ("real", "real")])
+def test_shape_sources_refuse_evaluation_pickles(nocs, sources):
+    with pytest.raises(UserError, match=r"camera_train\.pkl and real_train\.pkl only"):
+        NOCS(nocs[0], shape_sources=sources)
+
+
 def test_check_passes_and_reports_missing_files(nocs, tmp_path):
     root, _ = nocs
     assert NOCS(root).check().ok
+    assert NOCS(root, shape_sources=("camera", "real")).check().ok
     assert NOCS(tmp_path).check().counts  # empty folder: lists and models missing
+
+
+def test_data_check_reports_missing_meshes(nocs, tmp_path, capsys):
+    copy = tmp_path / "nocs"
+    shutil.copytree(nocs[0], copy)
+    shutil.rmtree(copy / "obj_models" / "train")  # the CAMERA meshes
+    assert main(["data", "check", str(copy), "--format", "nocs"]) == 0  # REAL: all there
+    capsys.readouterr()
+    assert main(["data", "check", str(copy), "--format", "nocs", "--source", "camera+real"]) == 1
+    out = capsys.readouterr().out
+    assert "2  missing CAD mesh" in out and "c0ffee00" in out
 
 
 def test_camera_encoded_depth_is_decoded(tmp_path):
