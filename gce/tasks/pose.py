@@ -12,6 +12,12 @@ Thin glue over :class:`~gce.models.gce_pose.GCEPoseNet` and
 - validation / test: per-image result dicts in the standard format, scored by
   :class:`~gce.metrics.posemap.PoseMAP` with the dataset's protocol; test also writes one
   result pickle per image (``<scene>/<frame>.pkl``) that ``gce evaluate`` scores identically.
+  Under DDP each process predicts a shard of the *instances* (the epoch sampler interleaves
+  them by rank, so one frame's objects land on several processes): the per-instance
+  predictions are gathered from all processes and de-duplicated by sample index before
+  frames are assembled, so every process scores every frame with all its predictions and
+  the table equals the single-process one. Logged training losses are averaged over processes
+  (``sync_dist``), as the loss of the global batch.
 """
 
 from __future__ import annotations
@@ -80,8 +86,10 @@ class PoseTask(pl.LightningModule):
         self.optimizer_config = optimizer
         self.total_steps = max(int(total_steps), 1)
         self.results_dir = results_dir
-        self.val_metric = PoseMAP(protocol=protocol, iou=iou)
-        self.test_metric = PoseMAP(protocol=protocol, iou=iou)
+        # The records are gathered across processes before frames are assembled (see
+        # _gather_records): every process then holds every frame, so the metrics do not sync.
+        self.val_metric = PoseMAP(protocol=protocol, iou=iou, sync_on_compute=False)
+        self.test_metric = PoseMAP(protocol=protocol, iou=iou, sync_on_compute=False)
         self._records: dict[str, list[dict[str, Any]]] = defaultdict(list)
         self.last_test_metrics: dict[str, float] = {}
 
@@ -126,7 +134,7 @@ class PoseTask(pl.LightningModule):
             batch_size=batch_size,
             on_step=True,
             on_epoch=True,
-            sync_dist=False,
+            sync_dist=True,  # the global batch's loss, not rank zero's share
         )
         self.log(
             "train/lr",
@@ -159,10 +167,12 @@ class PoseTask(pl.LightningModule):
     # ------------------------------------------------------------- evaluation
     def _collect(self, batch: dict[str, Any], split: str) -> None:
         _, prediction = self.predict_batch(batch)
+        index = batch.get("index")
         for i, key in enumerate(batch["image_key"]):
             self._records[split].append(
                 {
                     "key": key,
+                    "index": int(index[i]) if index is not None else None,
                     "category": int(batch["category"][i]),
                     "score": float(batch["score"][i]) if "score" in batch else 1.0,
                     "rotation": prediction.rotation[i].double().cpu().numpy(),
@@ -179,11 +189,33 @@ class PoseTask(pl.LightningModule):
         """Collect predictions of the test split."""
         self._collect(batch, "test")
 
+    def _gather_records(self, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """All processes' instance records, each sample once (every process gets them all).
+
+        The epoch sampler pads the last shard by wrapping, so a sample can be predicted by two
+        processes; records are kept once per sample index, in index order.
+        """
+        world = self.trainer.world_size if self._trainer is not None else 1
+        if world <= 1 or not torch.distributed.is_initialized():
+            return records
+        if any(record["index"] is None for record in records):
+            raise RuntimeError(
+                "pose evaluation under DDP needs the sample index in every batch ('index'), "
+                "to de-duplicate the samples the distributed sampler repeats"
+            )
+        shards: list[Any] = [None] * world
+        torch.distributed.all_gather_object(shards, records)
+        unique: dict[int, dict[str, Any]] = {}
+        for shard in shards:
+            for record in shard:
+                unique.setdefault(record["index"], record)
+        return [unique[i] for i in sorted(unique)]
+
     def _result_dicts(self, split: str, dataset_key: str) -> list[tuple[str, dict[str, Any]]]:
         datamodule = self.trainer.datamodule  # type: ignore[attr-defined]  # set by Trainer.fit
         dataset = datamodule.datasets[dataset_key]
         by_image: dict[str, list[dict[str, Any]]] = defaultdict(list)
-        for record in self._records.pop(split, []):
+        for record in self._gather_records(self._records.pop(split, [])):
             by_image[record["key"]].append(record)
         results = []
         for key in sorted(by_image):
@@ -199,13 +231,15 @@ class PoseTask(pl.LightningModule):
             self._records.pop("val", None)
             return
         self.log_validation_images()
-        results = self._result_dicts("val", "val")
+        results = self._result_dicts("val", "val")  # all processes' frames, on every process
         if not results:
             return
         self.val_metric.update([k for k, _ in results], [r for _, r in results])
         metrics = self.val_metric.compute()
         self.val_metric.reset()
-        self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, rank_zero_only=True)
+        # Equal on every process (same frames, same predictions), so the mean over processes
+        # is the value itself; every process's checkpoint callback sees the monitored value.
+        self.log_dict({f"val/{k}": float(v) for k, v in metrics.items()}, sync_dist=True)
 
     # ------------------------------------------- validation figures (gce.viz.overlays)
     validation_image_frames: int = 2
@@ -219,7 +253,12 @@ class PoseTask(pl.LightningModule):
         """
         datamodule: Any = getattr(self.trainer, "datamodule", None)
         dataset = getattr(datamodule, "datasets", {}).get("val")
-        if not self.validation_image_frames or dataset is None or not self.trainer.is_global_zero:
+        if not self.validation_image_frames or dataset is None:
+            return
+        # Trainer.log_dir broadcasts from rank zero: every process must ask (asked on rank zero
+        # alone, it left the others waiting in their next collective and DDP validation hung).
+        root = Path(self.trainer.log_dir or self.trainer.default_root_dir)
+        if not self.trainer.is_global_zero:
             return
         from gce.viz.overlays import save_and_log_images, validation_images
 
@@ -231,14 +270,13 @@ class PoseTask(pl.LightningModule):
         images = validation_images(
             self.predict_batch, dataset, self.validation_image_frames, epoch, prepare
         )
-        root = Path(self.trainer.log_dir or self.trainer.default_root_dir)
         folder = root / "images" / f"epoch_{epoch:04d}"
         save_and_log_images(images, folder, self.loggers, self.global_step)
 
     def on_test_epoch_end(self) -> None:
         """Score the test split, keep the table, write result pickles."""
         results = self._result_dicts("test", "test")
-        if self.results_dir is not None:
+        if self.results_dir is not None and self.trainer.is_global_zero:  # one writer
             for key, result in results:
                 write_result(Path(self.results_dir) / f"{key}.pkl", result)
         self.test_metric.update([k for k, _ in results], [r for _, r in results])

@@ -44,3 +44,27 @@ class GlobalLossRecorder(Callback):
         """Write the curve (rank zero)."""
         if trainer.is_global_zero:
             self.path.write_text(json.dumps(self.losses))
+
+
+class ValidationRecorder(Callback):
+    """Record the logged ``val/*`` metrics of every validation epoch into ``path`` (rank zero).
+
+    Args:
+        path: JSON file to write (a list of ``{metric: value}``, one per validation epoch).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.tables: list[dict[str, float]] = []
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """Keep this epoch's table (after the module's epoch-end hook logged it)."""
+        if trainer.sanity_checking:
+            return
+        metrics = trainer.callback_metrics
+        self.tables.append({k: float(v) for k, v in metrics.items() if k.startswith("val/")})
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """Write the tables (rank zero)."""
+        if trainer.is_global_zero:
+            self.path.write_text(json.dumps(self.tables))
