@@ -23,7 +23,13 @@ frame back to the camera frame (AG-Pose ``model/Net.py``: R̂ = Δr·r, t̂ = Δ
 ``points_camera``. With augmentation off the transform is the identity, so the pose task has
 one code path.
 
-Randomness is seeded from ``(seed, epoch, first sample index)`` of the batch.
+Randomness is seeded **per sample** from ``(seed, epoch, sample index)``, as the rest of the data
+path is: a sample draws the same augmentation whichever batch, batch size or process it lands
+in, so DDP at equal global batch trains as one process with augmentation on. The draws stay
+batched where kornia allows: each step's parameters are generated per sample (shape ``1``
+under that sample's seed) and concatenated, and one batched call applies them; only kornia's
+per-batch choices (ColorJitter's order of the four adjustments, the motion-blur kernel size)
+split the batch into groups of equal choice. The cost is measured in ``docs/performance.md``.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import math
 from typing import Any
 
 import kornia.augmentation as K
+import numpy as np
 import torch
 from kornia.color import hsv_to_rgb, rgb_to_hsv
 from torch import Tensor
@@ -47,6 +54,12 @@ __all__ = [
     "pose_to_camera",
     "transform_points",
 ]
+
+_AUGMENT_STREAM = 0x41554721
+"""Fourth entry of the per-sample seed sequence, apart from the sample's own draws."""
+
+_SCALARS_PER_SAMPLE = 8
+"""Geometric draws per sample: Δt (3), Euler angles (3), Δs, the geometric_p coin."""
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -144,7 +157,7 @@ class BatchAugmenter:
 
     Args:
         config: What to apply.
-        seed: Base seed; each batch's draws are seeded from (seed, epoch, first index).
+        seed: Base seed; each sample's draws are seeded from (seed, epoch, sample index).
     """
 
     def __init__(self, config: AugmentConfig, seed: int = 0) -> None:
@@ -162,10 +175,23 @@ class BatchAugmenter:
         self._blur3 = K.RandomGaussianBlur((3, 3), (0.1, 1.0), p=config.gaussian_blur_p * 0.8)
         self._blur5 = K.RandomGaussianBlur((5, 5), (0.1, 1.0), p=config.gaussian_blur_p * 0.2)
 
-    def _batch_seed(self, batch: dict[str, Any]) -> int:
-        epoch = int(batch["epoch"][0]) if "epoch" in batch else 0
-        first = int(batch["index"][0]) if "index" in batch else 0
-        return (self.seed * 1_000_003 + epoch * 10_007 + first) % (2**63)
+    def sample_seeds(self, batch: dict[str, Any]) -> list[tuple[int, int, int]]:
+        """Per sample, three 63-bit seeds (scalar draws, kornia parameters, noise images).
+
+        From ``numpy.random.SeedSequence([seed, epoch, index, stream])``; a batch without
+        ``index`` (e.g. a hand-built one) numbers its samples 0, 1, ... in batch order.
+        """
+        b = batch["points"].shape[0]
+        epochs = _per_sample(batch.get("epoch"), b, 0)
+        indices = _per_sample(batch.get("index"), b, None)
+        seeds = []
+        for i in range(b):
+            index = i if indices is None else indices[i]
+            words = np.random.SeedSequence(
+                [self.seed, epochs[i], index, _AUGMENT_STREAM]
+            ).generate_state(6, np.uint64)
+            seeds.append(tuple(int(w) & (2**63 - 1) for w in words[::2]))
+        return seeds  # type: ignore[return-value]
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
         """Augment ``batch`` in place (and return it); adds the transform entries."""
@@ -176,35 +202,41 @@ class BatchAugmenter:
         batch.update(identity_transform(b, device, dtype))
         if not (self.config.photometric or self.config.geometric):
             return batch
-        seed = self._batch_seed(batch)
-        devices = [device] if device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):
-            torch.manual_seed(seed)
-            generator = torch.Generator(device=device).manual_seed(seed)
-            if self.config.geometric:
-                self._geometric(batch, generator)
-            if self.config.photometric and "rgb" in batch:
-                batch["rgb"] = self._photometric(batch["rgb"], generator)
+        seeds = self.sample_seeds(batch)
+        if self.config.geometric:
+            self._geometric(batch, seeds)
+        if self.config.photometric and "rgb" in batch:
+            devices = [device] if device.type == "cuda" else []
+            with torch.random.fork_rng(devices=devices):  # kornia draws from the global RNG
+                batch["rgb"] = self._photometric(batch["rgb"], seeds)
         return batch
 
-    def _geometric(self, batch: dict[str, Any], generator: torch.Generator) -> None:
+    def _geometric(self, batch: dict[str, Any], seeds: list[tuple[int, int, int]]) -> None:
         cfg, points = self.config, batch["points"]
-        b, device, dtype = points.shape[0], points.device, points.dtype
+        device, dtype = points.device, points.dtype
+        u = torch.stack(
+            [
+                torch.rand(
+                    _SCALARS_PER_SAMPLE,
+                    generator=torch.Generator().manual_seed(seed[0]),
+                    dtype=torch.float64,
+                )
+                for seed in seeds
+            ]
+        ).to(device=device, dtype=dtype)
 
-        def uniform(shape: tuple[int, ...], lo: float, hi: float) -> Tensor:
-            u = torch.rand(shape, generator=generator, device=device, dtype=dtype)
-            return lo + (hi - lo) * u
+        def uniform(columns: slice | int, lo: float, hi: float) -> Tensor:
+            return lo + (hi - lo) * u[:, columns]
 
-        delta_t = uniform((b, 3), -cfg.shift, cfg.shift)
-        angles = uniform((b, 3), -cfg.rotation_deg, cfg.rotation_deg) * (math.pi / 180.0)
-        delta_r = euler_xyz_to_matrix(angles)
-        delta_s = uniform((b,), *cfg.scale_range)
+        delta_t = uniform(slice(0, 3), -cfg.shift, cfg.shift)
+        angles = uniform(slice(3, 6), -cfg.rotation_deg, cfg.rotation_deg) * (math.pi / 180.0)
+        delta_s = uniform(6, *cfg.scale_range)
         if cfg.geometric_p < 1.0:
-            keep = uniform((b,), 0.0, 1.0) < cfg.geometric_p
+            keep = u[:, 7] < cfg.geometric_p
             delta_t = torch.where(keep[:, None], delta_t, torch.zeros_like(delta_t))
             angles = torch.where(keep[:, None], angles, torch.zeros_like(angles))
-            delta_r = euler_xyz_to_matrix(angles)
             delta_s = torch.where(keep, delta_s, torch.ones_like(delta_s))
+        delta_r = euler_xyz_to_matrix(angles)
         center = batch["center"]
         ra = delta_r.transpose(1, 2)
         sa = 1.0 / delta_s
@@ -212,18 +244,86 @@ class BatchAugmenter:
         batch["aug_rotation"], batch["aug_scale"], batch["aug_translation"] = ra, sa, ta
         batch["points"] = transform_points(points, ra, sa, ta)
 
-    def _photometric(self, rgb: Tensor, generator: torch.Generator) -> Tensor:
+    def _kornia_params(
+        self, image: Tensor, seeds: list[tuple[int, int, int]]
+    ) -> list[dict[str, Tensor]]:
+        """Every kornia step's parameters, drawn per sample and concatenated over the batch."""
+        steps = self._kornia_steps()
+        per_step: list[list[dict[str, Tensor]]] = [[] for _ in steps]
+        one = torch.Size((1, *image.shape[1:]))
+        for seed in seeds:
+            torch.manual_seed(seed[1])
+            for j, step in enumerate(steps):
+                per_step[j].append(step.forward_parameters(one))
+        merged = []
+        for draws in per_step:
+            params: dict[str, Tensor] = {}
+            for key in draws[0]:
+                if key == "forward_input_shape":
+                    params[key] = torch.tensor(image.shape, dtype=draws[0][key].dtype)
+                elif key in ("order", "idx"):  # per-batch choices: one row per sample
+                    params[key] = torch.stack([d[key] for d in draws])
+                else:
+                    params[key] = torch.cat([d[key] for d in draws])
+            merged.append(params)
+        return merged
+
+    def _kornia_steps(self) -> list[Any]:
+        steps = [] if self._jitter is None else [self._jitter]
+        return [*steps, self._sharpen, self._motion, self._blur3, self._blur5]
+
+    def _jitter_per_sample(self, image: Tensor, params: dict[str, Tensor]) -> Tensor:
+        """ColorJitter with each sample's own order: one batched call per distinct order."""
+        assert self._jitter is not None
+        out = image.clone()
+        orders = params["order"]
+        for order in torch.unique(orders, dim=0):
+            rows = (orders == order).all(dim=1).nonzero().flatten()
+            sub = {
+                k: v[rows] for k, v in params.items() if k not in ("order", "forward_input_shape")
+            }
+            sub["order"] = order
+            sub["forward_input_shape"] = torch.tensor((len(rows), *image.shape[1:]))
+            rows = rows.to(image.device)
+            out[rows] = self._jitter(image[rows], params=_to(sub, image.device))
+        return out
+
+    def _motion_per_sample(self, image: Tensor, params: dict[str, Tensor]) -> Tensor:
+        """Motion blur with each sample's own kernel size: one batched call per size."""
+        out = image.clone()
+        apply = params["batch_prob"] > 0.5
+        sizes = params["ksize_factor"]
+        for size in torch.unique(sizes[apply]):
+            rows = (apply & (sizes == size)).nonzero().flatten()
+            sub = {
+                "ksize_factor": sizes[rows],
+                "angle_factor": params["angle_factor"][rows],
+                "direction_factor": params["direction_factor"][rows],
+                "idx": torch.zeros(1, dtype=torch.long),
+                "batch_prob": torch.ones(len(rows), dtype=torch.bool),
+                "forward_input_shape": torch.tensor((len(rows), *image.shape[1:])),
+            }
+            rows = rows.to(image.device)
+            out[rows] = self._motion(image[rows], params=_to(sub, image.device))
+        return out
+
+    def _photometric(self, rgb: Tensor, seeds: list[tuple[int, int, int]]) -> Tensor:
         cfg = self.config
         mean = rgb.new_tensor(_MEAN)[None, :, None, None]
         std = rgb.new_tensor(_STD)[None, :, None, None]
         image = (rgb * std + mean).clamp(0.0, 1.0)
-        b = image.shape[0]
+        device = image.device
+        params = self._kornia_params(image, seeds)
         if self._jitter is not None:
-            image = self._jitter(image)
+            image = self._jitter_per_sample(image, params.pop(0))
+        sharpen, motion, blur3, blur5 = params
+        # Draws of the HSV boost and the pixel noise: 5 scalars per sample, on the CPU.
+        u = torch.stack(
+            [torch.rand(5, generator=torch.Generator().manual_seed(s[2])) for s in seeds]
+        ).to(device)
         if cfg.hsv_boost:
+            sat, val = 1.25 + 0.2 * u[:, 0], 1.15 + 0.2 * u[:, 1]
             hsv = rgb_to_hsv(image)
-            sat = 1.25 + 0.2 * torch.rand(b, generator=generator, device=image.device)
-            val = 1.15 + 0.2 * torch.rand(b, generator=generator, device=image.device)
             hsv = torch.stack(
                 (
                     hsv[:, 0],
@@ -233,17 +333,40 @@ class BatchAugmenter:
                 dim=1,
             )
             image = hsv_to_rgb(hsv)
-        image = self._sharpen(image)
-        image = self._motion(image)
-        image = self._blur5(self._blur3(image))
+        image = self._sharpen(image, params=_to(sharpen, device))
+        image = self._motion_per_sample(image, motion)
+        image = self._blur5(
+            self._blur3(image, params=_to(blur3, device)), params=_to(blur5, device)
+        )
         if cfg.pixel_noise:
-            small = torch.rand(b, generator=generator, device=image.device) < 0.8
-            high = torch.where(small, 15, 25).to(image.device)
-            sigma = (torch.rand(b, generator=generator, device=image.device) * high).floor() / 255
-            noise = torch.randn(image.shape, generator=generator, device=image.device)
-            image = image + noise * sigma[:, None, None, None]
-            extra = torch.rand(b, generator=generator, device=image.device) < 0.2
-            noise = torch.randn(image.shape, generator=generator, device=image.device)
-            image = image + noise * (7.0 / 255) * extra[:, None, None, None]
+            small = u[:, 2] < 0.8
+            high = torch.where(small, 15, 25).to(device)
+            sigma = (u[:, 3] * high).floor() / 255
+            extra = u[:, 4] < 0.2
+            # Two noise images per sample from its own stream (contiguous per sample: the
+            # in-place normal_ of a strided view is many times slower).
+            noise = torch.empty((image.shape[0], 2, *image.shape[1:]), device=device)
+            for i, seed in enumerate(seeds):
+                generator = torch.Generator(device=device).manual_seed(seed[2] ^ 1)
+                noise[i].normal_(generator=generator)
+            noise = noise.to(image.dtype)
+            image = image + noise[:, 0] * sigma[:, None, None, None]
+            image = image + noise[:, 1] * (7.0 / 255) * extra[:, None, None, None]
         image = image.clamp(0.0, 1.0)
         return (image - mean) / std
+
+
+def _per_sample(values: Any, b: int, default: int | None) -> list[int] | None:
+    """A batch entry as ``b`` ints (a scalar is repeated); ``default`` when absent."""
+    if values is None:
+        return None if default is None else [default] * b
+    flat = torch.as_tensor(values).flatten().tolist()
+    if len(flat) == 1:
+        flat = flat * b
+    if len(flat) != b:
+        raise ValueError(f"batch entry has {len(flat)} values for a batch of {b} samples")
+    return [int(v) for v in flat]
+
+
+def _to(params: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    return {k: v.to(device) for k, v in params.items()}

@@ -98,6 +98,44 @@ def test_augmentation_is_seeded_by_the_batch(housecat):
     assert not torch.equal(a["points"], c["points"])
 
 
+def _split(batch: dict, rows: list[int]) -> dict:
+    return {
+        k: v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in rows]
+        for k, v in batch.items()
+    }
+
+
+def test_augmentation_is_seeded_per_sample_not_per_batch(housecat):
+    # A sample draws the same augmentation in a batch of 4 as in either half, in any order:
+    # DDP shards of B/2 then augment as one process at B.
+    full = _batch(housecat, 4)
+    assert full["index"].tolist() == [0, 1, 2, 3]
+    augmenter = BatchAugmenter(AugmentConfig(), seed=5)
+    whole = augmenter({k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in full.items()})
+    for rows in ([0, 1], [3, 2]):
+        part = augmenter(_split(full, rows))
+        for key in ("points", "aug_rotation", "aug_scale", "aug_translation"):
+            torch.testing.assert_close(part[key], whole[key][rows], rtol=0, atol=1e-6)
+        torch.testing.assert_close(part["rgb"], whole["rgb"][rows], rtol=0, atol=1e-5)
+    assert not torch.allclose(whole["aug_rotation"][0], whole["aug_rotation"][1])
+    assert not torch.allclose(whole["rgb"][0] - full["rgb"][0], whole["rgb"][1] - full["rgb"][1])
+
+
+def test_augmentation_seed_depends_on_seed_epoch_and_index(housecat):
+    augmenter = BatchAugmenter(AugmentConfig(photometric=False), seed=5)
+    base = augmenter(_batch(housecat, 2))
+    later = _batch(housecat, 2)
+    later["epoch"] = later["epoch"] + 1 if "epoch" in later else torch.ones(2, dtype=torch.long)
+    moved = _batch(housecat, 2)
+    moved["index"] = moved["index"] + 10
+    other_seed = BatchAugmenter(AugmentConfig(photometric=False), seed=6)(_batch(housecat, 2))
+    for other in (augmenter(later), augmenter(moved), other_seed):
+        assert not torch.allclose(other["aug_rotation"], base["aug_rotation"])
+    assert augmenter.sample_seeds(_batch(housecat, 2)) == augmenter.sample_seeds(
+        _batch(housecat, 2)
+    )
+
+
 def test_geometric_probability_leaves_some_samples_untouched(housecat):
     batch = _batch(housecat)
     cfg = AugmentConfig(photometric=False, geometric_p=0.0)

@@ -3,9 +3,9 @@
 One process at batch 4 and two ``ddp_spawn`` (gloo) processes at batch 2 each see the same
 samples per step (the epoch sampler shards one shuffled order by rank), start from the same
 weights, normalise with the same BatchNorm statistics (``sync_batchnorm``: gce's gloo
-SyncBatchNorm on CPU) and follow the same learning-rate schedule, so the global training loss
-(the mean over processes) must follow the single-process curve. Augmentation is off: its
-draws are seeded per batch shard (first sample index).
+SyncBatchNorm on CPU), draw the same augmentation per sample (seeded from seed, epoch and
+sample index, so augmentation stays on) and follow the same learning-rate schedule, so the
+global training loss (the mean over processes) must follow the single-process curve.
 
 Tolerance: relative 1e-4 per step over 4 optimiser steps (float32 sums in another order).
 
@@ -32,8 +32,6 @@ TINY_TRAINER = (
 COMMON = [
     "pose.epochs=4",  # 6 training frames: one step per epoch at global batch 4
     "data.val_split=null",
-    "data.augment_train.photometric=false",
-    "data.augment_train.geometric=false",
     "trainer.deterministic=true",
 ]
 RTOL = 1e-4
