@@ -34,6 +34,7 @@ from torch import Tensor
 
 from gce.config.recipe_schema import OptimizerConfig
 from gce.data.augment import pose_to_camera
+from gce.errors import DataError
 from gce.metrics.posemap import PoseMAP
 from gce.metrics.results_io import write_result
 from gce.models.gce_pose import GCEPoseNet, NetworkOutput
@@ -198,13 +199,14 @@ class PoseTask(pl.LightningModule):
         world = self.trainer.world_size if self._trainer is not None else 1
         if world <= 1 or not torch.distributed.is_initialized():
             return records
-        if any(record["index"] is None for record in records):
-            raise RuntimeError(
-                "pose evaluation under DDP needs the sample index in every batch ('index'), "
-                "to de-duplicate the samples the distributed sampler repeats"
-            )
         shards: list[Any] = [None] * world
-        torch.distributed.all_gather_object(shards, records)
+        torch.distributed.all_gather_object(shards, records)  # every process, even if empty
+        if any(record["index"] is None for shard in shards for record in shard):
+            raise DataError(
+                "pose evaluation under DDP needs the sample index in every batch (key "
+                "'index', as gce's PoseDataset writes it) to drop the samples the distributed "
+                "sampler repeats; add it to the dataset's samples or evaluate on one device."
+            )
         unique: dict[int, dict[str, Any]] = {}
         for shard in shards:
             for record in shard:
