@@ -182,16 +182,16 @@ class BatchAugmenter:
         ``index`` (e.g. a hand-built one) numbers its samples 0, 1, ... in batch order.
         """
         b = batch["points"].shape[0]
-        epochs = _per_sample(batch.get("epoch"), b, 0)
-        indices = _per_sample(batch.get("index"), b, None)
+        epochs = _per_sample(batch.get("epoch"), [0] * b)
+        indices = _per_sample(batch.get("index"), list(range(b)))
         seeds = []
-        for i in range(b):
-            index = i if indices is None else indices[i]
+        for epoch, index in zip(epochs, indices, strict=True):
             words = np.random.SeedSequence(
-                [self.seed, epochs[i], index, _AUGMENT_STREAM]
+                [self.seed, epoch, index, _AUGMENT_STREAM]
             ).generate_state(6, np.uint64)
-            seeds.append(tuple(int(w) & (2**63 - 1) for w in words[::2]))
-        return seeds  # type: ignore[return-value]
+            scalars, kornia, noise = (int(w) & (2**63 - 1) for w in words[::2])
+            seeds.append((scalars, kornia, noise))
+        return seeds
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
         """Augment ``batch`` in place (and return it); adds the transform entries."""
@@ -356,15 +356,17 @@ class BatchAugmenter:
         return (image - mean) / std
 
 
-def _per_sample(values: Any, b: int, default: int | None) -> list[int] | None:
-    """A batch entry as ``b`` ints (a scalar is repeated); ``default`` when absent."""
+def _per_sample(values: Any, fallback: list[int]) -> list[int]:
+    """A batch entry as one int per sample (a scalar is repeated); ``fallback`` when absent."""
     if values is None:
-        return None if default is None else [default] * b
+        return fallback
     flat = torch.as_tensor(values).flatten().tolist()
     if len(flat) == 1:
-        flat = flat * b
-    if len(flat) != b:
-        raise ValueError(f"batch entry has {len(flat)} values for a batch of {b} samples")
+        flat = flat * len(fallback)
+    if len(flat) != len(fallback):
+        raise ValueError(
+            f"batch entry has {len(flat)} values for a batch of {len(fallback)} samples"
+        )
     return [int(v) for v in flat]
 
 
