@@ -319,8 +319,8 @@ class Pipeline:
             return self._train_stage(name, digest, force, resume)
         lock = artifact_lock(self.store.root, name, digest)
         with lock.hold(wait, log=lambda line: self.log(f"[{name}] {line}")):
-            existing = self.store.get(name, digest)
-            if existing is not None and not force:
+            existing = None if force else self.artifact(name)  # the holder may have finished
+            if existing is not None:
                 self.log(
                     f"[{name}] reused: artifact {digest} was finished by the process this one "
                     f"waited for ({existing.path})"

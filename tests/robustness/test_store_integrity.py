@@ -15,6 +15,7 @@ import pytest
 
 from gce.cli import main
 from gce.pipeline import manifest
+from gce.pipeline.store import VERIFIED
 
 
 @pytest.fixture
@@ -47,7 +48,8 @@ def test_every_artifact_has_a_manifest_of_all_its_files(fitted) -> None:
     _, _, dirs = fitted
     for directory in dirs.values():
         files = json.loads((directory / manifest.MANIFEST).read_text())["files"]
-        assert set(files) == {"artifact.json", "out.json"}
+        written = {p.name for p in directory.iterdir() if p.name != manifest.MANIFEST}
+        assert {"artifact.json", "out.json"} <= set(files) == written - {VERIFIED}
         assert files["out.json"]["size"] == (directory / "out.json").stat().st_size
         assert files["out.json"]["sha256"] == manifest.sha256_file(directory / "out.json")
 
