@@ -106,6 +106,7 @@ def test_top_level_holds_only_entry_points_leaves_and_facades() -> None:
         "__main__.py",
         "categories.py",
         "cli.py",
+        "console.py",
         "errors.py",
         "registry.py",
         "safe_pickle.py",
@@ -118,3 +119,28 @@ def test_recipe_parsing_imports_neither_torch_nor_lightning(module: str) -> None
     code = f"import sys, {module}; print(sorted({{'torch', 'lightning'}} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["config", "recipes/synthcat.yaml"],
+        ["config", "recipes/housecat.yaml"],
+        ["config", "recipes/real275.yaml"],
+        ["config", "recipes/agpose_housecat.yaml"],
+        ["plugins"],
+    ],
+)
+def test_light_verbs_import_neither_torch_nor_lightning(argv: list[str]) -> None:
+    """Validating every shipped recipe and listing plugins reads only torch-free specs."""
+    code = (
+        "import sys, contextlib, io\n"
+        "from gce.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        f"    code = main({argv!r})\n"
+        "print(code, sorted({'torch', 'lightning'} & set(sys.modules)))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO
+    )
+    assert out.stdout.strip().splitlines()[-1] == "0 []", out.stderr

@@ -7,8 +7,9 @@ from importlib.metadata import EntryPoint
 import pytest
 
 from gce.errors import PluginError
-from gce.registry import Registry, component_node
+from gce.registry import PLUGIN_API_VERSION, Registry, component_node, declared_widths
 from helpers.fake_plugins import FakeFusion
+from helpers.fake_specs import LightConfig
 
 
 def _entry(
@@ -53,17 +54,84 @@ def test_unknown_group_is_an_error() -> None:
         Registry(entries=[]).names("gce.fusion")
 
 
-def test_two_distributions_claiming_one_name_names_both() -> None:
-    registry = Registry(
+def _clash() -> Registry:
+    return Registry(
         entries=[
             _entry("dup", "helpers.fake_plugins:FakeFusion", dist="pkg-a"),
-            _entry("dup", "helpers.fake_plugins:FakeFusion", dist="pkg-b"),
+            _entry("dup", "helpers.fake_specs:LIGHT", dist="pkg-b", version="2.0"),
+            _entry("solo", "helpers.fake_plugins:FakeFusion", dist="pkg-a"),
         ],
         autoload=True,
     )
+
+
+def test_a_clash_keeps_the_group_usable_and_lists_both() -> None:
+    registry = _clash()
+    assert registry.names("gce.fusions") == ["dup", "solo"]
+    assert registry.get("gce.fusions", "solo") is FakeFusion
+    both = [(i.name, i.distribution) for i in registry.infos("gce.fusions")]
+    assert both == [("dup", "pkg-a"), ("dup", "pkg-b"), ("solo", "pkg-a")]
+
+
+def test_a_clash_asks_the_recipe_key_for_a_distribution() -> None:
     with pytest.raises(PluginError) as excinfo:
-        registry.names("gce.fusions")
-    assert "pkg-a" in str(excinfo.value) and "pkg-b" in str(excinfo.value)
+        _clash().validate("gce.fusions", {"name": "dup"}, path="pose.fusion")
+    message = str(excinfo.value)
+    assert "'pkg-a'" in message and "'pkg-b'" in message
+    assert message.startswith("pose.fusion:")
+    assert "pose.fusion.distribution" in message
+
+
+def test_distribution_key_chooses_between_providers() -> None:
+    registry = _clash()
+    config = registry.validate("gce.fusions", {"name": "dup", "distribution": "pkg-b"})
+    assert config == LightConfig()
+    assert registry.info("gce.fusions", "dup", "pkg_b").version == "2.0"  # normalised name
+    fusion = registry.build(
+        "gce.fusions", {"name": "dup", "distribution": "pkg-a", "feature_dim": 3}
+    )
+    assert isinstance(fusion, FakeFusion) and fusion.config.feature_dim == 3
+    assert fusion.gce_plugin_info.distribution == "pkg-a"
+    with pytest.raises(PluginError, match="not registered by distribution 'pkg-c'"):
+        registry.validate("gce.fusions", {"name": "dup", "distribution": "pkg-c"})
+
+
+def test_a_spec_is_read_without_importing_its_implementation() -> None:
+    registry = Registry(entries=[_entry("light", "helpers.fake_specs:LIGHT", dist="pkg")])
+    spec = registry.spec("gce.fusions", "light")
+    assert spec.config is LightConfig and spec.trait("prototype_tokens") == "value"
+    assert declared_widths(spec, LightConfig(feature_dim=6)) == {
+        "feature_dim": 6,
+        "global_feature_dim": 4,
+    }
+    assert registry.validate("gce.fusions", {"name": "light", "context": 9}).context == 9
+    with pytest.raises(PluginError, match="failed to import its implementation"):
+        registry.get("gce.fusions", "light")  # helpers.broken_plugin raises at import
+
+
+def test_implementation_must_use_the_declared_config() -> None:
+    registry = Registry(entries=[_entry("odd", "helpers.fake_specs:MISMATCHED", dist="pkg")])
+    with pytest.raises(PluginError, match="declared config"):
+        registry.get("gce.fusions", "odd")
+
+
+@pytest.mark.parametrize(
+    ("target", "expected"),
+    [
+        ("helpers.fake_specs:FUTURE", r"built for gce plugin API >=2,<3; this gce provides"),
+        ("helpers.fake_specs:UNDECLARED", "declares no plugin API version"),
+    ],
+)
+def test_plugin_built_for_another_api_is_refused(target: str, expected: str) -> None:
+    registry = Registry(entries=[_entry("p", target, dist="pkg-x", version="3.1")])
+    with pytest.raises(PluginError, match=expected) as excinfo:
+        registry.validate("gce.fusions", {"name": "p"})
+    assert "pkg-x" in str(excinfo.value) and PLUGIN_API_VERSION in str(excinfo.value)
+
+
+def test_builtins_need_no_api_declaration() -> None:
+    registry = Registry(entries=[_entry("p", "helpers.fake_specs:UNDECLARED", dist="gce")])
+    assert registry.spec("gce.fusions", "p").plugin_api is None
 
 
 def test_broken_plugin_names_distribution_and_original_exception() -> None:

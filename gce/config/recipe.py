@@ -33,8 +33,9 @@ from omegaconf.errors import OmegaConfBaseException
 
 from gce.config.recipe_schema import Recipe
 from gce.config.schema import ValidationContext, validate_dataclass
+from gce.config.wiring import wire_pose
 from gce.errors import RecipeError
-from gce.registry import BUILTIN_DISTRIBUTION, Registry, get_registry
+from gce.registry import DISTRIBUTION_KEY, Registry, component_node, get_registry
 
 COMMAND_LINE = "command line"
 
@@ -47,23 +48,28 @@ class ComponentSpec:
         group: Entry-point group.
         name: Registered name.
         config: Instance of the plugin's ``Config`` dataclass.
+        distribution: The distribution chosen with ``distribution:`` in the node, when two
+            register the name (None: the only one).
     """
 
     group: str
     name: str
     config: Any
+    distribution: str | None = None
 
     def node(self) -> dict[str, Any]:
         """Return the plain recipe node that selects this component."""
-        return {"name": self.name, **dataclasses.asdict(self.config)}
+        return component_node(self.name, self.config, self.distribution)
 
     def build_class(self, registry: Registry | None = None) -> type:
         """The component's class."""
-        return (registry or get_registry()).get(self.group, self.name)
+        return (registry or get_registry()).get(self.group, self.name, self.distribution)
 
-    def build(self, registry: Registry | None = None) -> Any:
-        """Instantiate the component."""
-        return (registry or get_registry()).instantiate(self.group, self.name, self.config)
+    def build(self, registry: Registry | None = None, config: Any = None) -> Any:
+        """Instantiate the component (from ``config`` instead of its own, when given)."""
+        return (registry or get_registry()).instantiate(
+            self.group, self.name, self.config if config is None else config, self.distribution
+        )
 
 
 @dataclasses.dataclass
@@ -255,13 +261,20 @@ def validate(
     _check_plugin_distributions(skeleton.plugins, origins)
 
     def on_component(group: str, node: dict[str, Any], path: str) -> ComponentSpec:
+        distribution = node.get(DISTRIBUTION_KEY)
+        if distribution is not None and not isinstance(distribution, str):
+            raise RecipeError(
+                f"{path}.{DISTRIBUTION_KEY}: expected the name of a distribution (a string, "
+                f"e.g. gce-plugin-example), got {distribution!r}"
+            )
+        spec = registry.spec(group, node["name"], distribution, path)
         config = validate_dataclass(
-            registry.get(group, node["name"]).Config,
-            {k: v for k, v in node.items() if k != "name"},
+            spec.config,
+            {k: v for k, v in node.items() if k not in ("name", DISTRIBUTION_KEY)},
             path=path,
             context=ValidationContext(origins),
         )
-        return ComponentSpec(group, node["name"], config)
+        return ComponentSpec(group, node["name"], config, distribution)
 
     recipe = validate_dataclass(
         Recipe, data, context=ValidationContext(origins, on_component=on_component), source=source
@@ -277,43 +290,56 @@ def validate(
 
 
 def check_pose_components(recipe: Recipe, registry: Registry) -> list[str]:
-    """Return the invalid prior / fusion combinations of the pose section (paper Table 2)."""
+    """Return what does not fit in the pose section.
+
+    That is: prior / fusion pairs that make no Table 2 row, an observation token type the
+    image encoder lacks, and the widths the components exchange (:mod:`gce.config.wiring`).
+    """
     pose = recipe.pose
     if pose is None:
         return []
-    prior = registry.get("gce.priors", pose.prior.name)
-    fusion = registry.get("gce.fusions", pose.fusion.name)
+    prior = registry.spec("gce.priors", pose.prior.name, pose.prior.distribution)
+    fusion = registry.spec("gce.fusions", pose.fusion.name, pose.fusion.distribution)
+    points = prior.trait("points")
+    semantic = prior.trait("semantic", False)
+    geometry = prior.trait("geometry", False)
+    consumes_prior = fusion.trait("consumes_prior", True)
     names = f"prior '{pose.prior.name}' with fusion '{pose.fusion.name}'"
     problems = []
-    if prior.points is not None and not fusion.consumes_prior:
+    if points is not None and not consumes_prior:
         problems.append(
             f"pose: {names}: this fusion ignores the prior; use prior 'none' "
             "(the AG-Pose baseline) or a fusion such as 'gce_key'."
         )
-    if prior.points is None and fusion.consumes_prior:
+    if points is None and consumes_prior:
         problems.append(
             f"pose: {names}: this fusion needs a prior's global points; pick a "
             "prior (e.g. 'instance_semantic') or fusion 'none'."
         )
-    if prior.semantic and fusion.prototype_tokens is None:
+    if semantic and fusion.trait("prototype_tokens") is None:
         problems.append(
             f"pose: {names}: the prior carries semantic features but the fusion "
             "declares no prototype token type to build them from."
         )
-    config = pose.fusion.config
-    use_geometry = getattr(config, "use_geometry", None)
-    if use_geometry is not None and use_geometry != prior.geometry:
+    use_geometry = getattr(pose.fusion.config, "use_geometry", None)
+    if use_geometry is not None and use_geometry != geometry:
         problems.append(
             f"pose.fusion.use_geometry: {use_geometry} contradicts prior "
-            f"'{pose.prior.name}' (geometry={prior.geometry}); leave it unset."
+            f"'{pose.prior.name}' (geometry={geometry}); leave it unset."
         )
-    semantic_dim = getattr(config, "semantic_dim", None)
-    expected = getattr(pose.prior.config, "semantic_dim", 0) if prior.semantic else 0
-    if semantic_dim is not None and semantic_dim != expected:
+    image = registry.spec("gce.encoders", pose.image_encoder.name, pose.image_encoder.distribution)
+    token_types = image.trait("token_types")
+    if (
+        pose.observation_tokens is not None
+        and token_types is not None
+        and pose.observation_tokens not in token_types
+    ):
         problems.append(
-            f"pose.fusion.semantic_dim: {semantic_dim} contradicts prior "
-            f"'{pose.prior.name}' ({expected}); leave it unset."
+            f"pose.observation_tokens: {pose.observation_tokens!r} is not a token type of image "
+            f"encoder '{pose.image_encoder.name}' (it offers {', '.join(token_types)})."
         )
+    prototypes = recipe.prototypes.image_encoder if recipe.prototypes is not None else None
+    problems.extend(wire_pose(pose, recipe.data, registry, prototypes).problems)
     return problems
 
 
@@ -367,7 +393,7 @@ def plugin_versions(recipe: Recipe, registry: Registry) -> list[str]:
     """Return ``path: group/name from distribution version`` for every component used."""
     lines = []
     for path, spec in component_specs(recipe):
-        info = registry.info(spec.group, spec.name)
-        origin = "built-in" if info.distribution == BUILTIN_DISTRIBUTION else info.distribution
+        info = registry.info(spec.group, spec.name, spec.distribution)
+        origin = "built-in" if info.builtin else info.distribution
         lines.append(f"{path}: {spec.group}/{spec.name} from {origin} {info.version}")
     return lines

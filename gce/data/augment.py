@@ -34,7 +34,6 @@ split the batch into groups of equal choice. The cost is measured in ``docs/perf
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -44,6 +43,7 @@ import torch
 from kornia.color import hsv_to_rgb, rgb_to_hsv
 from torch import Tensor
 
+from gce.config.components.data import AugmentConfig
 from gce.geometry.rotations import euler_xyz_to_matrix
 
 __all__ = [
@@ -63,45 +63,6 @@ _SCALARS_PER_SAMPLE = 8
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
-
-
-@dataclasses.dataclass
-class AugmentConfig:
-    """Augmentation of one split (defaults: AG-Pose training).
-
-    Attributes:
-        photometric: Apply the RGB steps below.
-        color_jitter: Brightness, contrast, saturation, hue of ColorJitter (all 0: off).
-        hsv_boost: AG-Pose's always-on saturation / value boost.
-        sharpen_p: Probability of sharpening.
-        motion_blur_p: Probability of a motion blur (kernel 3-15 px).
-        gaussian_blur_p: Probability of a Gaussian blur (3×3 or 5×5, σ up to 1).
-        pixel_noise: Add AG-Pose's per-pixel Gaussian noise.
-        geometric: Apply the 3D point augmentation.
-        geometric_p: Probability per sample of the 3D augmentation (the paper's shape stage 2
-            rotates with p 0.5; AG-Pose always augments).
-        rotation_deg: Half-range of each Euler angle, degrees.
-        scale_range: Range of the isotropic scale Δs.
-        shift: Half-range of each component of Δt, metres.
-    """
-
-    photometric: bool = True
-    color_jitter: tuple[float, ...] = (0.4, 0.4, 0.4, 0.3)
-    hsv_boost: bool = True
-    sharpen_p: float = 0.2
-    motion_blur_p: float = 0.2
-    gaussian_blur_p: float = 0.2
-    pixel_noise: bool = True
-    geometric: bool = True
-    geometric_p: float = 1.0
-    rotation_deg: float = 20.0
-    scale_range: tuple[float, ...] = (0.8, 1.2)
-    shift: float = 0.02
-
-    @classmethod
-    def off(cls) -> AugmentConfig:
-        """No augmentation (validation and test)."""
-        return cls(photometric=False, geometric=False)
 
 
 def transform_points(

@@ -29,7 +29,14 @@ from typing import Any, ClassVar, Literal, cast
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset
 
-from gce.data.augment import AugmentConfig, BatchAugmenter
+from gce.config.components.data import (
+    AugmentConfig,
+    DataConfig,
+    HouseCat6DConfig,
+    NOCSConfig,
+    SynthCatConfig,
+)
+from gce.data.augment import BatchAugmenter
 from gce.data.datasets import (
     EpochSampler,
     MixedPoseDataset,
@@ -38,7 +45,6 @@ from gce.data.datasets import (
     collate,
 )
 from gce.data.reader import DatasetReader
-from gce.data.sample import SampleConfig
 from gce.errors import DataError
 
 __all__ = [
@@ -52,85 +58,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-@dataclasses.dataclass
-class DataConfig:
-    """Dataset, loader, sample and augmentation options of a pose DataModule.
-
-    Attributes:
-        root: Dataset root folder.
-        format: Layout: ``housecat6d`` (also SynthCat) or ``nocs``.
-        batch_size: Training batch size (paper: 36).
-        eval_batch_size: Validation / test batch size.
-        num_workers: DataLoader worker processes.
-        seed: Base seed of every per-sample draw (with epoch and index).
-        skip_bad: Skip unreadable samples and count them instead of stopping.
-        num_points: Observed points per sample (paper: 1024).
-        image_size: Crop side after resizing (paper: 224).
-        model_points: Points of the model cloud per sample (0: none).
-        fill_depth: IP-Basic hole filling of the depth, as AG-Pose.
-        point_jitter: AG-Pose's ±5 mm training point noise.
-        extra_channels: Extra per-frame maps to crop when present (``parts`` for SynthCat).
-        min_test_pixels: Evaluation keeps instances with more valid pixels than this.
-        frame_cache: Decoded, hole-filled frames kept in memory per dataset (least recently
-            used out). 1 re-reads a frame for every sample drawn from another frame (the
-            only sensible value for HouseCat6D's 20k training frames); a small dataset such as
-            the SynthCat demo fits whole and then costs the PNG decoding and depth filling
-            once instead of every epoch.
-        val_split: Split used for validation (``None``: no validation loop). Never ``test``.
-        test_split: Split used by ``gce test``.
-        augment_train: Augmentation of training batches.
-        augment_val: Augmentation of validation batches (off by default).
-        source: NOCS only: ``real`` (REAL275), ``camera`` (CAMERA25) or ``camera+real``
-            (train on both with a fixed per-batch mix, test on REAL275, as AG-Pose).
-        mix: ``camera+real`` only: CAMERA and REAL samples per training batch (AG-Pose:
-            30 + 10; ``batch_size`` must be their sum).
-        batches_per_epoch: ``camera+real`` only: training batches per epoch (AG-Pose: 4000).
-        test_masks: NOCS only: ``segmentation`` (the shipped Mask R-CNN results, as AG-Pose)
-            or ``gt`` (GT masks and labels).
-        mug_frame: NOCS only: frame of mug models and poses, ``spd`` (origin on the symmetry
-            axis, SPD's ``mug_meta`` re-labelling; what the model pickles hold) or ``nocs``.
-        mug_test_labels: NOCS only: frame the test ``_label.pkl`` mug poses are in (``nocs``
-            for DPDN / AG-Pose preprocessing, ``spd`` for SPD's).
-    """
-
-    root: str = "data/housecat6d"
-    format: Literal["housecat6d", "nocs"] = "housecat6d"
-    batch_size: int = 36
-    eval_batch_size: int = 36
-    num_workers: int = 4
-    seed: int = 0
-    skip_bad: bool = False
-    num_points: int = 1024
-    image_size: int = 224
-    model_points: int = 1024
-    fill_depth: bool = True
-    point_jitter: bool = True
-    extra_channels: tuple[str, ...] = ("parts",)
-    min_test_pixels: int = 16
-    frame_cache: int = 1
-    val_split: str | None = "val"
-    test_split: str = "test"
-    augment_train: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
-    augment_val: AugmentConfig = dataclasses.field(default_factory=AugmentConfig.off)
-    source: Literal["real", "camera", "camera+real"] = "real"
-    mix: tuple[int, ...] = (30, 10)
-    batches_per_epoch: int = 4000
-    test_masks: Literal["segmentation", "gt"] = "segmentation"
-    mug_frame: Literal["spd", "nocs"] = "spd"
-    mug_test_labels: Literal["nocs", "spd"] = "nocs"
-
-    def sample_config(self) -> SampleConfig:
-        """The :class:`SampleConfig` these options give."""
-        return SampleConfig(
-            num_points=self.num_points,
-            image_size=self.image_size,
-            model_points=self.model_points,
-            fill_depth=self.fill_depth,
-            point_jitter=self.point_jitter,
-            extra_channels=tuple(self.extra_channels),
-        )
 
 
 def make_reader(config: DataConfig) -> DatasetReader:
@@ -420,48 +347,7 @@ class ShapeDataModule(_BaseDataModule):
 class HouseCat6DDataModule(PoseDataModule):
     """HouseCat6D (10 classes, 852×1096 RGB-D), pose samples as AG-Pose builds them."""
 
-    @dataclasses.dataclass
-    class Config(DataConfig):
-        """HouseCat6D options (``format`` fixed to ``housecat6d``)."""
-
-        root: str = "data/housecat6d"
-        format: Literal["housecat6d", "nocs"] = "housecat6d"
-
-
-@dataclasses.dataclass
-class SynthGenerateConfig:
-    """How to generate SynthCat when the recipe asks for it (``gce data synth`` options).
-
-    Attributes:
-        scenes: Training scenes.
-        frames_per_scene: Frames per scene.
-        instances_per_category: Training instances per category.
-        heldout_per_category: Held-out instances per category (test scenes only).
-        val_scenes: Validation scenes.
-        val_heldout_per_category: Instances per category seen only in the validation scenes
-            (0: the validation scenes show training instances).
-        test_scenes: Test scenes (held-out instances).
-        width: Frame width in pixels.
-        height: Frame height in pixels.
-        categories: Categories to build (None: all ten).
-        objects_per_scene: Range of objects per scene.
-        seed: Dataset seed (the same options always give byte-identical files).
-        workers: Parallel worker processes.
-    """
-
-    scenes: int = 8
-    frames_per_scene: int = 8
-    instances_per_category: int = 4
-    heldout_per_category: int = 1
-    val_scenes: int = 1
-    val_heldout_per_category: int = 0
-    test_scenes: int = 2
-    width: int = 320
-    height: int = 240
-    categories: list[str] | None = None
-    objects_per_scene: tuple[int, int] = (4, 6)
-    seed: int = 0
-    workers: int = 0
+    Config = HouseCat6DConfig
 
 
 class SynthCatDataModule(PoseDataModule):
@@ -470,18 +356,7 @@ class SynthCatDataModule(PoseDataModule):
     synthetic = True
     """Results on it are a pipeline check; the pose stage says so under its test table."""
 
-    @dataclasses.dataclass
-    class Config(DataConfig):
-        """SynthCat options (HouseCat6D layout, ``parts`` maps read).
-
-        Attributes:
-            generate: Generate the dataset into ``root`` before the stages run (a complete
-                identical dataset already there is left alone); None: ``root`` must exist.
-        """
-
-        root: str = "data/synthcat"
-        format: Literal["housecat6d", "nocs"] = "housecat6d"
-        generate: SynthGenerateConfig | None = None
+    Config = SynthCatConfig
 
     @classmethod
     def prepare(cls, config: Config, log: Any = print) -> None:
@@ -513,10 +388,4 @@ class SynthCatDataModule(PoseDataModule):
 class NOCSDataModule(PoseDataModule):
     """NOCS REAL275 / CAMERA25 in the DPDN/SPD-preprocessed layout (6 classes)."""
 
-    @dataclasses.dataclass
-    class Config(DataConfig):
-        """NOCS options (``format`` fixed to ``nocs``; no val split)."""
-
-        root: str = "data/nocs"
-        format: Literal["housecat6d", "nocs"] = "nocs"
-        val_split: str | None = None
+    Config = NOCSConfig

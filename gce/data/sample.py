@@ -65,6 +65,7 @@ import numpy as np
 import torch
 
 from gce import safe_pickle
+from gce.config.components.data import SampleConfig
 from gce.data.depth_fill import fill_missing
 from gce.data.records import (
     FrameRecord,
@@ -93,34 +94,6 @@ __all__ = [
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-
-@dataclasses.dataclass
-class SampleConfig:
-    """How a sample is built (defaults: the paper / AG-Pose configuration).
-
-    Attributes:
-        num_points: N, observed points per sample.
-        image_size: S, side of the resized crop.
-        model_points: M, points of the complete model cloud (0: leave ``model_points`` out).
-        fill_depth: Hole-fill the depth (IP-Basic multiscale) before masking, as AG-Pose.
-        point_jitter: Add N(0, 1 mm) clipped to ±5 mm to training points, as AG-Pose.
-        crop_multiple: The crop side is rounded up to a multiple of this.
-        crop_max: The crop side is capped at this (AG-Pose: 440). The side is also capped at
-            the image's shorter side so small images (SynthCat, fixtures) stay inside.
-        symmetric_canonical: Replace symmetric classes' rotation by the max-trace one.
-        extra_channels: Extra per-frame maps to crop when the frame has them (``parts``).
-    """
-
-    num_points: int = 1024
-    image_size: int = 224
-    model_points: int = 1024
-    fill_depth: bool = True
-    point_jitter: bool = True
-    crop_multiple: int = 40
-    crop_max: int = 440
-    symmetric_canonical: bool = True
-    extra_channels: tuple[str, ...] = ("parts",)
 
 
 def get_bbox(

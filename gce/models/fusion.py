@@ -23,80 +23,15 @@ key / value tokens: the fusion declares the token type, the pipeline builds that
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any
-
 import torch
 from torch import Tensor, nn
 
+from gce.config.components.fusions import GCEFusionConfig, NoFusionConfig
 from gce.models.interfaces import Fusion
-
-
-def _as_yaml_data(value: Any) -> Any:
-    """Tuples -> lists, so a nested node equals itself after a YAML round trip."""
-    if isinstance(value, dict):
-        return {key: _as_yaml_data(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [_as_yaml_data(item) for item in value]
-    return value
 
 
 def _positional_encoding(width: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(3, width), nn.ReLU(), nn.Linear(width, width))
-
-
-@dataclasses.dataclass
-class GCEFusionConfig:
-    """Parameters of the GCE fusion.
-
-    Attributes:
-        feature_dim: Keypoint feature width C (paper: 256).
-        semantic_dim: Width Cs of the prior's semantic features (DINOv2 ViT-S/14: 384; 0 when
-            the prior carries none). None: follow the prior (the pose stage fills it in;
-            384 when the fusion is built on its own).
-        use_geometry: Encode the prior points with ``geometry_encoder`` (the prior's Table 2
-            geometry switch). None: follow the prior (True when built on its own).
-        geometry_dim: Channels of F_global taken by geometry when semantics are present too.
-        geometry_encoder: Point-encoder node (``gce.encoders``) for P_global's geometry.
-        positional_dim: Width of each positional encoding.
-        num_heads: Cross-attention heads (AG-Pose's blocks: 4).
-        dropout: Attention dropout.
-    """
-
-    feature_dim: int = 256
-    semantic_dim: int | None = None
-    use_geometry: bool | None = None
-    geometry_dim: int = 128
-    geometry_encoder: dict[str, Any] = dataclasses.field(
-        default_factory=lambda: {"name": "pointnet2_msg"}
-    )
-    positional_dim: int = 64
-    num_heads: int = 4
-    dropout: float = 0.0
-
-    def __post_init__(self) -> None:
-        self.geometry_encoder = _as_yaml_data(self.geometry_encoder)
-        if self.use_geometry is False and self.semantic_dim == 0:
-            raise ValueError("a GCE fusion needs geometry, semantics or both")
-        if self.geometry_on and self.semantics and not 0 < self.geometry_dim < self.feature_dim:
-            raise ValueError(
-                f"geometry_dim must lie in (0, feature_dim={self.feature_dim}), got "
-                f"{self.geometry_dim}"
-            )
-        if self.feature_dim % self.num_heads:
-            raise ValueError(
-                f"feature_dim {self.feature_dim} is not divisible by num_heads {self.num_heads}"
-            )
-
-    @property
-    def geometry_on(self) -> bool:
-        """Whether the geometry branch is built (None counts as on)."""
-        return self.use_geometry is not False
-
-    @property
-    def semantics(self) -> int:
-        """The semantic width in effect (None counts as 384, DINOv2 ViT-S/14)."""
-        return 384 if self.semantic_dim is None else self.semantic_dim
 
 
 class GCEFusion(Fusion):
@@ -184,17 +119,6 @@ class GCEValueFusion(GCEFusion):
     """GCE fusion over a semantic prototype built from DINOv2 value tokens."""
 
     prototype_tokens = "value"
-
-
-@dataclasses.dataclass
-class NoFusionConfig:
-    """Parameters of the no-op fusion.
-
-    Attributes:
-        feature_dim: Keypoint feature width C.
-    """
-
-    feature_dim: int = 256
 
 
 class NoFusion(Fusion):

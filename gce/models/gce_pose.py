@@ -29,7 +29,7 @@ from gce.config.network import NetworkConfig
 from gce.models.gafa import GeometricAwareFeatureAggregator
 from gce.models.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor
 from gce.models.image_features import PointImageFeatures
-from gce.models.interfaces import Fusion, ImageEncoder, PointEncoder, Prior
+from gce.models.interfaces import Fusion, ImageEncoder, PointEncoder, Prior, run_component
 from gce.models.keypoints import KeypointDetector
 
 
@@ -182,15 +182,36 @@ class GCEPoseNet(nn.Module):
         centred = points - offset
         tokens = self.image_tokens(image)
         image_features = self.feature_mlp(tokens, choose, (image.shape[-2], image.shape[-1]))
-        point_features = self.point_encoder(centred, None)
+        batch, num_points, _ = centred.shape
+        c = self.config
+        point_features = run_component(
+            self.point_encoder,
+            "point encoder",
+            {"output": (batch, num_points, c.point_feature_dim)},
+            centred,
+            None,
+        )
         features = torch.cat([point_features, image_features], dim=-1)
         detected = self.IAKD(centred, features)
         keypoint_features = self.GAFA(detected.features, detected.xyz, features, centred)
         reconstruction, delta = self.reconstructor(detected.xyz, keypoint_features)
         prior_points = centred if observed is None else observed - offset
-        context = self.prior(prior_points, category)
-        keypoint_features = self.fusion(
-            detected.xyz, keypoint_features, context.xyz, context.semantic
+        semantic_dim = self.prior.semantic_dim if self.prior.semantic else None
+        context = run_component(
+            self.prior,
+            "prior",
+            {"xyz": (batch, None, 3), "semantic": (batch, None, semantic_dim)},
+            prior_points,
+            category,
+        )
+        keypoint_features = run_component(
+            self.fusion,
+            "fusion",
+            {"output": tuple(keypoint_features.shape)},
+            detected.xyz,
+            keypoint_features,
+            context.xyz,
+            context.semantic,
         )
         nocs = self.nocs_predictor(keypoint_features, category)
         rotation, translation, size = self.estimator(detected.xyz, nocs, keypoint_features)

@@ -48,6 +48,8 @@ class Component(nn.Module, ABC):
     """
 
     Config: ClassVar[type] = EmptyConfig
+    interface: ClassVar[str] = ""
+    """Which interface the class implements (a key of ``gce.registry.INTERFACE_WIDTHS``)."""
 
     def __init__(self, config: Any) -> None:
         super().__init__()
@@ -77,6 +79,7 @@ class ImageEncoder(Component):
             with random weights say ``False`` and runs report it.
     """
 
+    interface = "image_encoder"
     out_dim: int
     patch_size: int
     in_channels: int = 3
@@ -100,10 +103,14 @@ class PointEncoder(Component):
     Attributes:
         in_features: Channels of the optional per-point input features (0: xyz only).
         out_dim: Channels of the returned per-point features.
+        min_points: Fewest points ``forward`` accepts (PointNet++: its first-level samples);
+            a recipe's ``data.num_points`` must reach it.
     """
 
+    interface = "point_encoder"
     in_features: int = 0
     out_dim: int
+    min_points: int = 1
 
     @abstractmethod
     def forward(self, xyz: Tensor, features: Tensor | None = None) -> Tensor:
@@ -127,6 +134,7 @@ class Fusion(Component):
         global_feature_dim: Cg, the width of the global features it consumes (0: none).
     """
 
+    interface = "fusion"
     prototype_tokens: str | None = None
     consumes_prior: bool = True
     feature_dim: int
@@ -176,6 +184,7 @@ class Prior(Component):
         semantic_dim: Cs, width of the semantic features (0 when ``semantic`` is off).
     """
 
+    interface = "prior"
     points: str | None = None
     geometry: bool = False
     semantic: bool = False
@@ -195,3 +204,80 @@ GROUP_INTERFACES: dict[str, type] = {  # abstract interfaces, used with issubcla
     "gce.priors": Prior,
 }
 """Interface each model group's plugins must subclass (``gce.encoders`` admits either encoder)."""
+
+
+def _shape(value: Any) -> Any:
+    if isinstance(value, Tensor):
+        return tuple(value.shape)
+    if isinstance(value, tuple | list):
+        return type(value)(_shape(item) for item in value)
+    return None if value is None else type(value).__name__
+
+
+def _fits(shape: tuple[int, ...], expected: tuple[int | None, ...]) -> bool:
+    return len(shape) == len(expected) and all(
+        want is None or got == want for got, want in zip(shape, expected, strict=True)
+    )
+
+
+def run_component(
+    component: Component,
+    role: str,
+    expected: dict[str, tuple[int | None, ...]],
+    *inputs: Any,
+) -> Any:
+    """Call a component and check its output shapes against the interface contract.
+
+    A third-party plugin (built through the registry, so it carries ``gce_plugin_info``)
+    whose ``forward`` raises or returns a wrong shape is reported as that plugin's
+    :class:`~gce.errors.PluginError`, naming the expected and the returned shapes; the same
+    fault in a built-in component is a bug in gce and raises ``RuntimeError``.
+
+    Args:
+        component: The component.
+        role: What the network uses it as (``"point encoder"``, ``"fusion"``, ...).
+        expected: Output name -> expected shape (None: any size on that axis). The name
+            ``"output"`` is the returned tensor; other names are fields of a returned
+            :class:`PriorOutput` (a ``None`` field is not checked).
+        *inputs: The positional ``forward`` arguments.
+
+    Returns:
+        The component's output.
+    """
+    from gce.errors import PluginError, UserError
+
+    info = getattr(component, "gce_plugin_info", None)
+    third_party = info is not None and not info.builtin
+    who = (
+        f"{role} '{info.name}' from distribution '{info.distribution}' {info.version} "
+        f"({info.target})"
+        if third_party
+        else f"built-in {role} {type(component).__name__}"
+    )
+    try:
+        output = component(*inputs)
+    except UserError:
+        raise
+    except Exception as error:
+        if not third_party:
+            raise
+        raise PluginError(
+            f"{who} failed in forward on inputs of shapes {_shape(inputs)}: "
+            f"{type(error).__name__}: {error}. The fault is in the plugin: run "
+            "gce.testing.check_component on it, then upgrade or fix that distribution."
+        ) from error
+    for name, shape in expected.items():
+        value = output if name == "output" else getattr(output, name, None)
+        if name != "output" and value is None:
+            continue
+        if isinstance(value, Tensor) and _fits(tuple(value.shape), shape):
+            continue
+        wanted = tuple("*" if size is None else size for size in shape)
+        message = (
+            f"{who} returned {name} of shape {_shape(value)}, but the interface expects "
+            f"{wanted} here (inputs {_shape(inputs)}); see gce.models.interfaces."
+        )
+        if third_party:
+            raise PluginError(f"{message} The fault is in the plugin: upgrade or fix it.")
+        raise RuntimeError(message)
+    return output

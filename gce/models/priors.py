@@ -19,12 +19,12 @@ uses a seeded :class:`SyntheticShapeBank`.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Protocol
 
 import torch
 from torch import Tensor, nn
 
+from gce.config.components.priors import PriorConfig
 from gce.models.interfaces import Prior, PriorOutput
 
 
@@ -95,18 +95,6 @@ class SyntheticShapeBank(nn.Module):
     def semantic(self, category: Tensor) -> Tensor:
         """Return the random semantic features of ``category``."""
         return self.semantics[category]
-
-
-@dataclasses.dataclass
-class PriorConfig:
-    """Parameters of a built-in prior (its switches are fixed by the registered name).
-
-    Attributes:
-        semantic_dim: Cs of the semantic prototype the pipeline builds (DINOv2 ViT-S/14: 384);
-            ignored by priors without semantics.
-    """
-
-    semantic_dim: int = 384
 
 
 class ShapePrior(Prior):

@@ -14,7 +14,8 @@ pose:
   image_encoder: {name: fake_points}
   point_encoder: {name: fake_points, out_dim: 6}
   prior: {name: fake_prior}
-  fusion: {name: fake_fusion, feature_dim: 16}
+  fusion: {name: fake_fusion, feature_dim: 16, dropout: 0.5}
+  network: {feature_dim: 16, image_feature_dim: 10}
 """
 
 
@@ -159,8 +160,10 @@ def test_saved_recipe_reloads_to_the_same_recipe(tmp_path: Path, base: Path, fak
 
 
 def test_delete_then_replace_a_node(base: Path, fake_registry) -> None:
-    loaded = load_recipe(base, ["~pose.fusion", "pose.fusion={name: fake_fusion, heads: 3}"])
-    assert loaded.recipe.pose.fusion.config.feature_dim == 8  # the base's 16 is gone
+    loaded = load_recipe(
+        base, ["~pose.fusion", "pose.fusion={name: fake_fusion, heads: 3, feature_dim: 16}"]
+    )
+    assert loaded.recipe.pose.fusion.config.dropout == 0.0  # the base's 0.5 is gone
     assert loaded.recipe.pose.fusion.config.heads == 3
     with pytest.raises(RecipeError, match=r"no key 'pose\.nothing' to delete"):
         load_recipe(base, ["~pose.nothing"])

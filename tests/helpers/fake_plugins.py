@@ -15,6 +15,7 @@ class FakeFusion(Fusion):
     """Adds a learned bias to keypoint features (test double)."""
 
     prototype_tokens = "key"
+    plugin_api = ">=1,<2"
 
     @dataclasses.dataclass
     class Config:
@@ -45,6 +46,8 @@ class FakeFusion(Fusion):
 class FakePointEncoder(PointEncoder):
     """A per-point linear map (test double)."""
 
+    plugin_api = ">=1,<2"
+
     @dataclasses.dataclass
     class Config:
         """Parameters of the fake encoder."""
@@ -69,6 +72,7 @@ class FakePrior(Prior):
     """Returns the observed points as the prior (test double)."""
 
     points = "instance"
+    plugin_api = ">=1,<2"
 
     @dataclasses.dataclass
     class Config:

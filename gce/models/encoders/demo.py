@@ -16,7 +16,6 @@ Both set ``pretrained = False``; runs report it.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable
 from typing import Any
 
@@ -24,8 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gce.config.components.encoders import RandomViTDemoConfig, SynthCatPartsConfig
 from gce.errors import UserError
-from gce.models.encoders.dinov2 import TokenType, ViTTokenEncoder
+from gce.models.encoders.dinov2 import ViTTokenEncoder
 from gce.models.encoders.vit import TOKEN_TYPES, ViTArch, random_vit
 from gce.models.interfaces import ImageEncoder
 
@@ -33,29 +33,7 @@ from gce.models.interfaces import ImageEncoder
 class RandomViTDemo(ViTTokenEncoder):
     """NOT PRETRAINED: small DINOv2-shaped ViT with frozen seeded random weights (demo only)."""
 
-    @dataclasses.dataclass
-    class Config:
-        """Recipe parameters of ``vit_demo``.
-
-        Attributes:
-            token_type: Token type ``forward`` returns when the caller names none.
-            embed_dim: Token width (``out_dim``).
-            depth: Transformer blocks.
-            num_heads: Attention heads.
-            image_size: Crop side the position table is made for (other multiples of 14 are
-                interpolated, as in DINOv2).
-            seed: Seed of the random weights.
-            frozen: Keep the random weights fixed (the point of the demo: a stand-in for a
-                frozen foundation model).
-        """
-
-        token_type: TokenType = "prenorm"
-        embed_dim: int = 96
-        depth: int = 4
-        num_heads: int = 3
-        image_size: int = 224
-        seed: int = 0
-        frozen: bool = True
+    Config = RandomViTDemoConfig
 
     pretrained = False
 
@@ -89,23 +67,7 @@ class SynthCatPartsOracle(ImageEncoder):
     itself cannot favour either setting.
     """
 
-    @dataclasses.dataclass
-    class Config:
-        """Recipe parameters of ``synthcat_parts``.
-
-        Attributes:
-            num_parts: Number of part ids, background included (ids 0 .. num_parts - 1).
-            dim: Embedding width (``out_dim``).
-            patch_size: Output stride, as a ViT patch (14 gives DINOv2's 16 x 16 grid at 224).
-            seed: Seed of the embedding table and the key / value maps.
-            token_type: Token type ``forward`` returns when the caller names none.
-        """
-
-        num_parts: int = 32
-        dim: int = 64
-        patch_size: int = 14
-        seed: int = 0
-        token_type: TokenType = "prenorm"
+    Config = SynthCatPartsConfig
 
     in_channels = 1
     input_key = "parts"

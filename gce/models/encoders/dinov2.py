@@ -29,11 +29,17 @@ import os
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
+from gce.config.components.encoders import (
+    DINOv2Config,
+    DINOv2ViTB14Config,
+    DINOv2ViTL14Config,
+    DINOv2ViTS14Config,
+)
 from gce.errors import UserError
 from gce.models.encoders.vit import (
     DINOV2_ARCHS,
@@ -53,8 +59,6 @@ _HF_MODEL_IDS = {
 }
 _OFFICIAL_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_{v}/dinov2_{v}_pretrain.pth"
 _IGNORED_KEYS = ("mask_token",)  # pretraining-only parameter, unused at inference
-
-TokenType = Literal["prenorm", "normed", "key", "value"]
 
 
 class ViTTokenEncoder(ImageEncoder):
@@ -144,33 +148,7 @@ class DINOv2Encoder(ViTTokenEncoder):
 
     variant: ClassVar[str] = ""
 
-    @dataclasses.dataclass
-    class Config:
-        """Recipe parameters of a DINOv2 encoder.
-
-        Attributes:
-            weights: Path to the checkpoint: the official ``dinov2_<variant>_pretrain.pth`` or a
-                Hugging Face ``model.safetensors`` (or a folder holding one). ``None`` reads
-                the ``GCE_DINOV2_WEIGHTS`` environment variable.
-            token_type: Token type ``forward`` returns when the caller names none.
-            frozen: Freeze all ViT parameters (AG-Pose and GCE-Pose keep DINOv2 frozen).
-            pretrain_image_size: Image side the checkpoint's position table was trained at
-                (518 for every released DINOv2: a 37 x 37 table). Inputs of any multiple of 14
-                work; the table is interpolated to their patch grid.
-            interpolate_offset: DINOv2's position-resize offset: 0.1 reproduces the official
-                models (what AG-Pose ran); 0 matches transformers' ``Dinov2Model``.
-            allow_random_init: Without weights, build random (seeded, not pretrained) weights
-                instead of failing: for tests and timing only.
-            seed: Seed of the random weights when ``allow_random_init`` applies.
-        """
-
-        weights: str | None = None
-        token_type: TokenType = "prenorm"
-        frozen: bool = True
-        pretrain_image_size: int = 518
-        interpolate_offset: float = 0.1
-        allow_random_init: bool = False
-        seed: int = 0
+    Config = DINOv2Config
 
     def __init__(self, config: Config) -> None:
         super().__init__(config)
@@ -205,9 +183,7 @@ class DINOv2ViTS14(DINOv2Encoder):
 
     variant = "vits14"
 
-    @dataclasses.dataclass
-    class Config(DINOv2Encoder.Config):
-        """Recipe parameters of ``dinov2_vits14`` (see :class:`DINOv2Encoder.Config`)."""
+    Config = DINOv2ViTS14Config
 
 
 class DINOv2ViTB14(DINOv2Encoder):
@@ -215,9 +191,7 @@ class DINOv2ViTB14(DINOv2Encoder):
 
     variant = "vitb14"
 
-    @dataclasses.dataclass
-    class Config(DINOv2Encoder.Config):
-        """Recipe parameters of ``dinov2_vitb14`` (see :class:`DINOv2Encoder.Config`)."""
+    Config = DINOv2ViTB14Config
 
 
 class DINOv2ViTL14(DINOv2Encoder):
@@ -225,9 +199,7 @@ class DINOv2ViTL14(DINOv2Encoder):
 
     variant = "vitl14"
 
-    @dataclasses.dataclass
-    class Config(DINOv2Encoder.Config):
-        """Recipe parameters of ``dinov2_vitl14`` (see :class:`DINOv2Encoder.Config`)."""
+    Config = DINOv2ViTL14Config
 
 
 VARIANT_CLASSES: dict[str, type[DINOv2Encoder]] = {
@@ -245,7 +217,7 @@ def build_dinov2(variant: str = "vits14", **config: Any) -> DINOv2Encoder:
 
     Args:
         variant: ``"vits14"``, ``"vitb14"`` or ``"vitl14"``.
-        **config: Fields of :class:`DINOv2Encoder.Config`.
+        **config: Fields of :class:`gce.config.components.encoders.DINOv2Config`.
     """
     cls = VARIANT_CLASSES[variant]
     return cls(cls.Config(**config))

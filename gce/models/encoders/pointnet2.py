@@ -6,7 +6,8 @@ Four set-abstraction (SA) levels with two radii each, four feature-propagation (
 a 128-d feature per input point; every shared-MLP layer is a 1×1 convolution without bias,
 BatchNorm and ReLU, and grouped xyz are relative to the centre (not divided by the radius). The
 same class serves the observed partial cloud, the stage-2 shape-code regressor and the
-reconstructed global shape (GCE-Pose §3.3-3.4); all sizes live in :class:`PointNet2MSG.Config`.
+reconstructed global shape (GCE-Pose §3.3-3.4); all sizes live in
+:class:`gce.config.components.encoders.PointNet2MSGConfig`.
 
 Two layouts of the shared MLPs compute the same function (equal outputs for equal weights):
 
@@ -31,15 +32,14 @@ level (:func:`gce.geometry.pointops.farthest_point_sample_with_table`).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Literal, cast
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gce.config.components.encoders import Layout, PointNet2MSGConfig
 from gce.geometry.pointops import (
-    FPS_TIE_RULES,
     DistanceTable,
     FpsTieRule,
     ball_query_from_sq_dist,
@@ -48,8 +48,6 @@ from gce.geometry.pointops import (
     three_nn_interpolate,
 )
 from gce.models.interfaces import PointEncoder
-
-Layout = Literal["channels_last", "conv2d"]
 
 
 class _PointwiseWeight(nn.Module):
@@ -276,108 +274,13 @@ class _FeaturePropagation(nn.Module):
 class PointNet2MSG(PointEncoder):
     """PointNet++ MSG point encoder (AG-Pose's configuration), pure PyTorch, any device."""
 
-    @dataclasses.dataclass
-    class Config:
-        """Recipe parameters of :class:`PointNet2MSG`; the defaults are AG-Pose's.
+    Config = PointNet2MSGConfig
 
-        Attributes:
-            in_features: Channels of optional per-point input features (0: xyz only).
-            npoints: FPS centres per SA level (non-increasing, the last ``>= 3``).
-            radii: Ball radii per SA level, one per scale, in the units of the input (m).
-            nsamples: Neighbours per SA level and scale.
-            sa_mlps: Shared-MLP widths per SA level and scale, after the input width
-                (``3 + C_prev`` with ``use_xyz``).
-            fp_mlps: Shared-MLP widths per FP level, finest first (FP1 .. FP4); the first
-                FP level's last width is ``out_dim``.
-            use_xyz: Concatenate relative xyz before the grouped features.
-            exclude_near_origin: Reproduce the CUDA FPS kernel's exclusion of points within
-                ≈3.16 cm of the origin (a bug for centred clouds, see
-                :func:`gce.geometry.pointops.farthest_point_sample`); only for official
-                AG-Pose checkpoints.
-            fps_tie_rule: How FPS picks among points tied at the largest distance:
-                ``kernel`` (default) as the CUDA kernel's thread reduction does, which AG-Pose
-                checkpoints need; ``lowest_index`` the lowest index, as pure-PyTorch ports do.
-                Ties occur with duplicate points and, with ``exclude_near_origin``, on small
-                objects (see :mod:`gce.geometry.pointops`, *FPS tie rule*).
-            layout: ``channels_last`` (fast on CPU) or ``conv2d`` (AG-Pose's arrangement);
-                equal outputs for equal weights.
-        """
-
-        in_features: int = 0
-        npoints: tuple[int, ...] = (512, 256, 128, 64)
-        radii: tuple[tuple[float, ...], ...] = (
-            (0.01, 0.02),
-            (0.02, 0.04),
-            (0.04, 0.08),
-            (0.08, 0.16),
-        )
-        nsamples: tuple[tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
-        sa_mlps: tuple[tuple[tuple[int, ...], ...], ...] = (
-            ((16, 16, 32), (16, 16, 32)),
-            ((32, 32, 64), (32, 32, 64)),
-            ((64, 64, 128), (64, 64, 128)),
-            ((128, 128, 256), (128, 128, 256)),
-        )
-        fp_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (256, 256), (256, 256), (512, 512))
-        use_xyz: bool = True
-        exclude_near_origin: bool = False
-        fps_tie_rule: FpsTieRule = "kernel"
-        layout: Layout = "channels_last"
-
-        def __post_init__(self) -> None:
-            levels = len(self.npoints)
-            problems = []
-            if levels < 1:
-                problems.append("npoints must name at least one SA level")
-            for name in ("radii", "nsamples", "sa_mlps", "fp_mlps"):
-                if len(getattr(self, name)) != levels:
-                    problems.append(
-                        f"{name} has {len(getattr(self, name))} levels but npoints has {levels}"
-                    )
-            if any(b > a for a, b in zip(self.npoints, self.npoints[1:], strict=False)) or (
-                levels and self.npoints[-1] < 3
-            ):
-                problems.append(f"npoints must be non-increasing and >= 3, got {self.npoints}")
-            for level, (radii, nsamples, mlps) in enumerate(
-                zip(self.radii, self.nsamples, self.sa_mlps, strict=False)
-            ):
-                if not (len(radii) == len(nsamples) == len(mlps) >= 1):
-                    problems.append(
-                        f"SA level {level}: radii, nsamples and sa_mlps need one entry per scale, "
-                        f"got {len(radii)}, {len(nsamples)}, {len(mlps)}"
-                    )
-                if any(r <= 0 for r in radii) or any(k < 1 for k in nsamples):
-                    problems.append(f"SA level {level}: radii and nsamples must be positive")
-                if any(not widths or min(widths) < 1 for widths in mlps):
-                    problems.append(f"SA level {level}: every MLP needs positive widths")
-            if self.fps_tie_rule not in FPS_TIE_RULES:
-                problems.append(
-                    f"fps_tie_rule must be one of {', '.join(FPS_TIE_RULES)}, "
-                    f"got {self.fps_tie_rule!r}"
-                )
-            if any(not widths or min(widths) < 1 for widths in self.fp_mlps):
-                problems.append("fp_mlps: every MLP needs positive widths")
-            if self.in_features < 0 or (not self.use_xyz and self.in_features == 0):
-                problems.append("in_features must be >= 0, and > 0 when use_xyz is false")
-            if problems:
-                raise ValueError("invalid PointNet2MSG config: " + "; ".join(problems))
-
-        @classmethod
-        def tiny(cls, **overrides: Any) -> PointNet2MSG.Config:
-            """A two-level network of a few thousand parameters, for tests and demos."""
-            fields: dict[str, Any] = {
-                "npoints": (32, 8),
-                "radii": ((0.05, 0.1), (0.1, 0.2)),
-                "nsamples": ((4, 8), (4, 8)),
-                "sa_mlps": (((8, 16), (8, 16)), ((16, 16), (16, 16))),
-                "fp_mlps": ((16, 16), (32,)),
-            }
-            return cls(**{**fields, **overrides})
-
-    def __init__(self, config: PointNet2MSG.Config) -> None:
+    def __init__(self, config: PointNet2MSGConfig) -> None:
         super().__init__(config)
         self.in_features = config.in_features
         self.out_dim = config.fp_mlps[0][-1]
+        self.min_points = config.npoints[0]
         self.SA_modules = nn.ModuleList()
         channels = [config.in_features]
         for npoint, radii, nsamples, mlps in zip(

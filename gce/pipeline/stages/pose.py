@@ -9,7 +9,6 @@ per image into the artifact, plus the metric tables.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -18,7 +17,8 @@ from typing import Any
 import torch
 
 from gce.config.recipe_schema import PoseConfig
-from gce.errors import UserError
+from gce.config.wiring import check_built, component_label, wire_pose
+from gce.errors import RecipeError, UserError
 from gce.pipeline.runner import LAST_CHECKPOINT, Stage, StageContext
 from gce.registry import Registry
 
@@ -26,30 +26,59 @@ NETWORK_FILE = "network.pt"
 RESULTS_DIR = "results"
 
 
-def build_network(pose: PoseConfig, num_categories: int, registry: Registry) -> Any:
-    """Instantiate the GCE-Pose network of a validated pose section."""
-    from gce.models.fusion import GCEFusionConfig
+def build_network(
+    pose: PoseConfig,
+    num_categories: int,
+    registry: Registry,
+    data: Any = None,
+    prototype_encoder: Any = None,
+) -> Any:
+    """Instantiate the GCE-Pose network of a validated pose section.
+
+    Widths the recipe leaves ``null`` are filled in from the components that provide them
+    (:func:`gce.config.wiring.wire_pose`); built components whose configs declare no width
+    are checked after building (:func:`gce.config.wiring.check_built`).
+
+    Args:
+        pose: The pose section.
+        num_categories: Classes of the dataset.
+        registry: Registry the recipe was validated with.
+        data: The recipe's ``data`` component (for ``num_points``), when known.
+        prototype_encoder: ``prototypes.image_encoder`` when the recipe sets one.
+
+    Raises:
+        RecipeError: The components' widths do not fit.
+    """
     from gce.models.gce_pose import GCEPoseNet
 
+    wiring = wire_pose(pose, data, registry, prototype_encoder)
+    if wiring.problems:
+        raise RecipeError(_problems("the pose network's components do not fit", wiring.problems))
     prior = pose.prior.build(registry)
-    fusion_spec = pose.fusion
-    config = fusion_spec.config
-    if isinstance(config, GCEFusionConfig):  # fill the switches that follow the prior
-        config = dataclasses.replace(
-            config,
-            use_geometry=prior.geometry if config.use_geometry is None else config.use_geometry,
-            semantic_dim=prior.semantic_dim if config.semantic_dim is None else config.semantic_dim,
-        )
-    fusion = registry.instantiate("gce.fusions", fusion_spec.name, config)
+    fusion = pose.fusion.build(registry, wiring.fusion)
+    point_encoder = pose.point_encoder.build(registry, wiring.point_encoder)
+    labels = [
+        component_label("point encoder", pose.point_encoder, registry),
+        component_label("prior", pose.prior, registry),
+        component_label("fusion", pose.fusion, registry),
+    ]
+    num_points = getattr(getattr(data, "config", None), "num_points", None)
+    problems = check_built(pose, point_encoder, prior, fusion, num_points, labels)
+    if problems:
+        raise RecipeError(_problems("the pose network's components do not fit", problems))
     return GCEPoseNet(
         pose.network,
         num_categories,
         pose.image_encoder.build(registry),
-        pose.point_encoder.build(registry),
+        point_encoder,
         prior,
         fusion,
         pose.observation_tokens,
     )
+
+
+def _problems(what: str, problems: list[str]) -> str:
+    return f"{what}:\n" + "\n".join(f"  - {line}" for line in problems)
 
 
 class PoseStage(Stage):
@@ -99,7 +128,10 @@ class PoseStage(Stage):
         """The DataModule and the network, its prior bound to the shape artifacts."""
         recipe, registry = self.loaded.recipe, self.loaded.registry
         datamodule = recipe.data.build(registry)
-        network = build_network(self._pose, len(datamodule.reader.categories), registry)
+        prototypes = recipe.prototypes.image_encoder if recipe.prototypes is not None else None
+        network = build_network(
+            self._pose, len(datamodule.reader.categories), registry, recipe.data, prototypes
+        )
         if self.consumes:
             from gce.ssr.shape_bank import load_shape_bank
 

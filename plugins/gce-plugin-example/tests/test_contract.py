@@ -34,4 +34,4 @@ def test_fusion_starts_near_identity() -> None:
 def test_registry_reports_distribution() -> None:
     info = get_registry().info("gce.fusions", "gated_pool")
     assert info.distribution == "gce-plugin-example"
-    assert info.version == "0.1.0"
+    assert info.version == "0.2.0"

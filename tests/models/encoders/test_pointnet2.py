@@ -215,3 +215,10 @@ def test_bad_inputs_say_what_is_wrong() -> None:
         model(torch.zeros(1, 64, 3), torch.zeros(1, 64, 2))
     with pytest.raises(ValueError, match=r"features must be \(B, N, 3\)"):
         PointNet2MSG(Config.tiny(in_features=3))(torch.zeros(1, 64, 3))
+
+
+def test_torch_free_tie_rules_agree_with_pointops() -> None:
+    from gce.config.components import encoders
+    from gce.geometry import pointops
+
+    assert encoders.FPS_TIE_RULES == pointops.FPS_TIE_RULES

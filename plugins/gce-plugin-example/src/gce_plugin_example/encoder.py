@@ -6,42 +6,30 @@ embedding, projected to ``out_dim``; a cheap stand-in for PointNet++ when protot
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import Tensor, nn
 
 from gce.models.interfaces import PointEncoder
+from gce_plugin_example.configs import PLUGIN_API, PointMLPLiteConfig
 
 
 class PointMLPLite(PointEncoder):
     """Shared per-point MLP with a max-pooled global feature (example plugin)."""
 
-    @dataclasses.dataclass
-    class Config:
-        """Parameters of :class:`PointMLPLite`.
+    Config = PointMLPLiteConfig
+    plugin_api = PLUGIN_API
 
-        Attributes:
-            in_features: Extra per-point input channels besides xyz.
-            hidden_dim: Width of the shared MLP.
-            out_dim: Width of the per-point output.
-        """
-
-        in_features: int = 0
-        hidden_dim: int = 64
-        out_dim: int = 128
-
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: PointMLPLiteConfig) -> None:
         super().__init__(config)
         self.in_features = config.in_features
-        self.out_dim = config.out_dim
+        self.out_dim = 128 if config.out_dim is None else config.out_dim
         self.local = nn.Sequential(
             nn.Linear(3 + config.in_features, config.hidden_dim),
             nn.LayerNorm(config.hidden_dim),
             nn.ReLU(),
             nn.Linear(config.hidden_dim, config.hidden_dim),
         )
-        self.head = nn.Linear(2 * config.hidden_dim, config.out_dim)
+        self.head = nn.Linear(2 * config.hidden_dim, self.out_dim)
 
     def forward(self, xyz: Tensor, features: Tensor | None = None) -> Tensor:
         """Map ``(B, N, 3)`` points (and optional features) to ``(B, N, out_dim)``."""

@@ -8,12 +8,11 @@ so the fusion starts as the identity F_out = F_kpt.
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import Tensor, nn
 
 from gce.models.interfaces import Fusion
+from gce_plugin_example.configs import PLUGIN_API, GatedPoolConfig
 
 
 class GatedPoolFusion(Fusion):
@@ -21,31 +20,20 @@ class GatedPoolFusion(Fusion):
 
     prototype_tokens = "key"
 
-    @dataclasses.dataclass
-    class Config:
-        """Parameters of :class:`GatedPoolFusion`.
+    Config = GatedPoolConfig
+    plugin_api = PLUGIN_API
 
-        Attributes:
-            feature_dim: Keypoint feature width C.
-            global_feature_dim: Width of the prior's semantic features (0: positions only).
-            hidden_dim: Width of the context embedding.
-        """
-
-        feature_dim: int = 256
-        global_feature_dim: int = 0
-        hidden_dim: int = 128
-
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: GatedPoolConfig) -> None:
         super().__init__(config)
-        self.feature_dim = config.feature_dim
-        self.global_feature_dim = config.global_feature_dim
+        self.feature_dim = 256 if config.feature_dim is None else config.feature_dim
+        self.global_feature_dim = config.global_feature_dim or 0
         self.embed = nn.Sequential(
-            nn.Linear(3 + config.global_feature_dim, config.hidden_dim),
+            nn.Linear(3 + self.global_feature_dim, config.hidden_dim),
             nn.ReLU(),
             nn.Linear(config.hidden_dim, config.hidden_dim),
         )
-        self.to_keypoints = nn.Linear(config.hidden_dim, config.feature_dim)
-        self.gate = nn.Parameter(torch.full((config.feature_dim,), -4.0))
+        self.to_keypoints = nn.Linear(config.hidden_dim, self.feature_dim)
+        self.gate = nn.Parameter(torch.full((self.feature_dim,), -4.0))
 
     def forward(
         self,
