@@ -20,8 +20,14 @@ registry-wide checks are used::
 4. config round trip: the config written as a recipe node, dumped to YAML, read back and
    validated against ``Config`` equals the original, and the component rebuilt from it gives
    identical outputs for identical weights;
-5. when ``name`` is given, the registry resolves that name in the component's group to the
-   same class (the entry point is declared correctly).
+5. the declaration: a third-party component states the plugin API it was built for
+   (``plugin_api``) and this gce provides it; every width its declaration names
+   (:data:`gce.registry.INTERFACE_WIDTHS`, from its ``PluginSpec`` or its config fields)
+   equals the built component's attribute, so gce can check a recipe's widths before it
+   builds anything;
+6. when ``name`` is given, the registry resolves that name in the component's group to the
+   same class, through the declaration the entry point names (``distribution`` picks one
+   when two distributions register the name).
 """
 
 from __future__ import annotations
@@ -36,7 +42,9 @@ import yaml
 from torch import Tensor, nn
 
 from gce.config.schema import validate_dataclass
+from gce.errors import PluginError
 from gce.models.interfaces import Component, Fusion, ImageEncoder, PointEncoder, Prior, PriorOutput
+from gce.registry import PluginSpec, check_plugin_api, declared_widths, get_registry
 
 _GROUP_OF: dict[type, str] = {  # abstract interfaces, used with issubclass
     ImageEncoder: "gce.encoders",
@@ -188,6 +196,7 @@ def check_component(
     config: Any = None,
     *,
     name: str | None = None,
+    distribution: str | None = None,
     batch_size: int = 2,
     atol: float = 1e-5,
     seed: int = 0,
@@ -198,6 +207,7 @@ def check_component(
         component: The component class (built from ``config``) or an instance.
         config: Config instance for a class; default ``cls.Config()``.
         name: Registered name to check against the entry-point registry.
+        distribution: The distribution registering ``name``, when two do.
         batch_size: Batch size of the example inputs.
         atol: Tolerance of the round-trip output comparisons.
         seed: Seed for weights and example inputs.
@@ -242,15 +252,40 @@ def check_component(
     rebuilt.load_state_dict(instance.state_dict())
     _assert_same(reference, _outputs(rebuilt, inputs), f"{cls.__name__} config round trip", atol)
 
+    spec = PluginSpec.from_class(cls)
     if name is not None:
-        from gce.registry import get_registry
-
         group = _GROUP_OF[interface]
-        registered = get_registry().get(group, name)
+        registry = get_registry()
+        try:
+            spec = registry.spec(group, name, distribution)
+            registered = registry.get(group, name, distribution)
+        except PluginError as error:
+            raise ContractError(f"'{name}' in {group}: {error}") from error
         _expect(
             registered is cls,
             f"'{name}' in {group} resolves to {registered.__module__}.{registered.__qualname__}, "
             f"not {cls.__module__}.{cls.__qualname__}",
+        )
+    _check_declaration(cls, instance, spec)
+
+
+def _check_declaration(cls: type, instance: Component, spec: PluginSpec) -> None:
+    if not cls.__module__.startswith("gce."):
+        try:
+            check_plugin_api(spec.plugin_api, cls.__qualname__)
+        except PluginError as error:
+            raise ContractError(str(error)) from error
+    _expect(
+        spec.interface == instance.interface,
+        f"{cls.__name__}: declared as a {spec.interface} but implements {instance.interface}",
+    )
+    for width, value in declared_widths(spec, instance.config).items():
+        actual = getattr(instance, width, None)
+        _expect(
+            value is None or value == actual,
+            f"{cls.__name__}: its declaration gives {width}={value} for this config, but the "
+            f"built component has {width}={actual}; declare the width as the config field "
+            "that sets it, or a gce.registry.Width computing it (docs/plugins.md)",
         )
 
 

@@ -86,3 +86,46 @@ def test_registered_name_must_resolve_to_the_class() -> None:
     pytest.importorskip("gce_plugin_example")
     with pytest.raises(ContractError, match="resolves to"):
         check_fusion(FakeFusion, name="gated_pool")
+
+
+class Undeclared(PointEncoder):
+    """A well-behaved encoder that states no plugin API."""
+
+    @dataclasses.dataclass
+    class Config:
+        out_dim: int = 4
+
+    def __init__(self, config: Config) -> None:
+        super().__init__(config)
+        self.out_dim = config.out_dim
+        self.linear = nn.Linear(3, config.out_dim)
+
+    def forward(self, xyz: Tensor, features: Tensor | None = None) -> Tensor:
+        return self.linear(xyz)
+
+
+class DoublesItsWidth(Undeclared):
+    """Outputs twice the width its config field ``out_dim`` declares."""
+
+    plugin_api = ">=1,<2"
+
+    def __init__(self, config: Undeclared.Config) -> None:
+        super().__init__(config)
+        self.out_dim = 2 * config.out_dim
+        self.linear = nn.Linear(3, self.out_dim)
+
+
+class BuiltForTheFuture(Undeclared):
+    plugin_api = ">=2"
+
+
+def test_missing_or_foreign_plugin_api_is_caught() -> None:
+    with pytest.raises(ContractError, match="declares no plugin API"):
+        check_component(Undeclared)
+    with pytest.raises(ContractError, match="built for gce plugin API >=2"):
+        check_component(BuiltForTheFuture)
+
+
+def test_declared_width_must_match_the_component() -> None:
+    with pytest.raises(ContractError, match=r"gives out_dim=4 .* has out_dim=8"):
+        check_component(DoublesItsWidth)
