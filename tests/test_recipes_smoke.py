@@ -28,61 +28,9 @@ import torch
 from gce.cli import main
 from gce.config.recipe import load_recipe
 from helpers.dataset_writers.nocs import write_nocs
+from helpers.tiny_recipes import CPU, GCE_FUSION, TINY
 
 ROOT = Path(__file__).parents[1] / "recipes"
-TINY_POINTNET = (
-    "{name: pointnet2_msg, npoints: [32, 8], radii: [[0.05, 0.1], [0.1, 0.2]], "
-    "nsamples: [[4, 8], [4, 8]], sa_mlps: [[[8, 16], [8, 16]], [[16, 16], [16, 16]]], "
-    "fp_mlps: [[16, 16], [32]]}"
-)
-TINY = [
-    "trainer.enable_progress_bar=false",
-    "trainer.log_every_n_steps=1",
-    "data.num_workers=0",
-    "data.batch_size=4",
-    "data.eval_batch_size=8",
-    "data.num_points=128",
-    "data.model_points=64",
-    "data.image_size=56",
-    "shape_stage1.num_points=64",
-    "shape_stage1.dense_points=300",
-    "shape_stage1.epochs=2",
-    "shape_stage1.phase_max_epochs=1",
-    "shape_stage1.plateau_patience=1",
-    "shape_stage1.kmeans_iterations=1",
-    "prototypes.image_size=56",
-    "prototypes.knn=4",
-    "prototypes.visualise=false",
-    f"shape_stage2.encoder={TINY_POINTNET}",
-    "shape_stage2.head_hidden=[16]",
-    "shape_stage2.epochs=1",
-    "shape_stage2.batch_size=4",
-    f"pose.point_encoder={TINY_POINTNET}",
-    "pose.fusion.feature_dim=32",
-    "pose.network.feature_dim=32",
-    "pose.network.image_feature_dim=16",
-    "pose.network.num_keypoints=8",
-    "pose.network.attention_ffn=32",
-    "pose.network.detector_blocks=1",
-    "pose.network.gafa_neighbours=[4]",
-    "pose.network.nocs_hidden=32",
-    "pose.network.nocs_blocks=1",
-    "pose.network.nocs_bins=16",
-    "pose.network.reconstructor_hidden=32",
-    "pose.network.points_per_keypoint=2",
-    "pose.network.pose_hidden=32",
-    "pose.network.pose_bottleneck=16",
-    "pose.epochs=1",
-    "pose.steps_per_epoch=2",
-    "pose.checkpoint_every_n_epochs=null",
-]
-GCE_FUSION = [  # the GCE fusion's own widths (absent from the AG-Pose baseline's fusion)
-    "pose.fusion.geometry_dim=16",
-    "pose.fusion.positional_dim=16",
-    "pose.fusion.num_heads=2",
-    f"pose.fusion.geometry_encoder={TINY_POINTNET}",
-]
-CPU = ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.strategy=auto"]
 GPU_PRESETS = ("gpu", "ddp", "slurm", "torchrun")
 
 
