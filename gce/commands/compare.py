@@ -10,8 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 
-from rich.console import Console
-
+from gce.console import console as make_console
 from gce.experiments.compare import compare, find_runs, rich_tables, write_comparison
 
 
@@ -45,10 +44,10 @@ def run(args: argparse.Namespace) -> int:
         if args.out:
             out = stack.enter_context(output_folder(args.out, "compare", args.force))
         comparison = compare(find_runs(args.runs), metrics)
-        console = Console(highlight=False)
+        console = make_console(highlight=False)
         for table in rich_tables(comparison):
             console.print(table)
         written = write_comparison(comparison, out) if out is not None else []
     for path in written:
-        Console(stderr=True, highlight=False).print(f"wrote {path}")
+        make_console(stderr=True, highlight=False).print(f"wrote {path}")
     return 0

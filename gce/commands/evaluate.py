@@ -18,6 +18,7 @@ import warnings
 from rich.console import Console
 
 from gce.commands.outputs import output_folder
+from gce.console import console as make_console
 from gce.errors import UserError
 from gce.metrics.protocols import PROTOCOLS
 
@@ -62,10 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``gce evaluate``; returns the exit code (user mistakes raise ``UserError``)."""
-    console = Console()
-    if not console.is_terminal:  # logs and pipes: do not squash the table into 80 columns
-        console = Console(width=160)
-    errors = Console(stderr=True, soft_wrap=True)  # a wrapped file path cannot be copied
+    console = make_console()  # logs and pipes: tables keep their width
+    errors = make_console(stderr=True, soft_wrap=True)  # a wrapped file path cannot be copied
     if args.iou_thresholds is not None and any(not 0 <= t <= 1 for t in args.iou_thresholds):
         raise UserError(f"--iou-thresholds must lie in [0, 1], got {args.iou_thresholds}.")
     with contextlib.ExitStack() as stack:

@@ -20,10 +20,9 @@ import argparse
 import shlex
 import sys
 
-from rich.console import Console
-
 from gce.config.recipe import LoadedRecipe, load_recipe
 from gce.config.recipe_schema import STAGE_NAMES
+from gce.console import console as make_console
 from gce.pipeline.runner import LAST_CHECKPOINT, Pipeline
 from gce.tasks.interrupt import Interrupted, stop_on_signals
 
@@ -67,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(loaded.to_yaml())
         return 0
-    console = Console(stderr=True, highlight=False, markup=False)
+    console = make_console(stderr=True, highlight=False, markup=False)
     try:
         with stop_on_signals():
             pipeline = Pipeline(loaded, log=console.print, verify=args.verify)

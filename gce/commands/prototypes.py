@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import argparse
 
-from rich.console import Console
-
 from gce.config.recipe import load_recipe
 from gce.config.recipe_schema import STAGE_NAMES
+from gce.console import console as make_console
 from gce.errors import RecipeError
 from gce.pipeline.runner import Pipeline
 
@@ -38,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         )
     before = [s for s in STAGE_NAMES[: STAGE_NAMES.index(STAGE)] if s in stages]
     # markup off: the pipeline's "[stage]" prefixes are text, not rich tags
-    console = Console(stderr=True, highlight=False, markup=False, soft_wrap=True)
+    console = make_console(stderr=True, highlight=False, markup=False, soft_wrap=True)
     pipeline = Pipeline(loaded, log=console.print)
     results = pipeline.run(before, force=False) if before else []
     results += pipeline.run([STAGE], force=args.force)

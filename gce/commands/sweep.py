@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rich.console import Console
 from rich.table import Table
 
+from gce.console import console as make_console
 from gce.errors import UserError
 from gce.experiments.sweep import Sweep, parse_seeds
 from gce.tasks.interrupt import Interrupted
@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Validate the grid, run the points that are not done, print the summary."""
-    console = Console(stderr=True, highlight=False)
+    console = make_console(stderr=True, highlight=False)
     seed_keys = args.seed_keys.split(",") if args.seed_keys else None
     sweep = Sweep(
         args.recipe,

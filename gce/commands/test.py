@@ -12,10 +12,9 @@ import datetime as dt
 from pathlib import Path
 from typing import cast
 
-from rich.console import Console
-
 from gce.commands.outputs import output_folder
 from gce.config.recipe import load_recipe
+from gce.console import console as make_console
 from gce.errors import UserError
 from gce.pipeline.runner import Pipeline
 from gce.pipeline.stages.pose import PoseStage
@@ -65,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     with output_folder(_out_dir(loaded, args, "test"), "test", args.force) as out:
         loaded.save(out)
         stage.test(stage.task(network), datamodule, out, out / "logs")
-    Console(stderr=True).print(f"results and tables in {out}")
+    make_console(stderr=True).print(f"results and tables in {out}")
     return 0
 
 
@@ -88,7 +87,7 @@ def run_validate(args: argparse.Namespace) -> int:
             checkpoints=False,
         )
         metrics = trainer.validate(stage.task(network), datamodule=datamodule, verbose=False)
-    console = Console()
+    console = make_console()
     for name, value in sorted((metrics[0] if metrics else {}).items()):
         console.print(f"{name:<20} {value:8.2f}")
     return 0

@@ -11,7 +11,9 @@ says how to sync them).
 
 from __future__ import annotations
 
+import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,36 @@ def wandb_mode(loaded: LoadedRecipe) -> str:
     return os.environ.get("WANDB_MODE") or loaded.recipe.tracking.mode
 
 
+_LITMODELS_TIP = "Tip: For seamless cloud uploads and versioning"
+_LOG_DIR_WARNING = r"Experiment logs directory .* exists and is not empty"
+
+
+class _DropLitmodelsTip(logging.Filter):
+    """Lightning advertises the litmodels service at every ``fit``; gce uploads nothing."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return _LITMODELS_TIP not in record.getMessage()
+
+
+logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_DropLitmodelsTip())
+
+
+class RunDirCSVLogger(CSVLogger):
+    """Lightning's CSV logger writing ``metrics.csv`` straight into gce's run directory.
+
+    The run directory already holds gce's own files (``recipe.yaml``, ``run.json``) when the
+    logger starts, which Lightning would report as "log directory exists and is not empty"
+    at every stage; the warning is meaningless here and is not shown.
+    """
+
+    @property
+    def experiment(self) -> Any:
+        """The CSV writer, created without the non-empty-directory warning."""
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_LOG_DIR_WARNING)
+            return super().experiment
+
+
 def make_loggers(loaded: LoadedRecipe, stage: str, run_dir: Path, run_name: str) -> list[Logger]:
     """Return the Lightning loggers of one stage run.
 
@@ -36,7 +68,7 @@ def make_loggers(loaded: LoadedRecipe, stage: str, run_dir: Path, run_name: str)
         run_dir: The run directory; ``metrics.csv`` is written there.
         run_name: Run name (recipe + labelled overrides, or the sweep point's name).
     """
-    loggers: list[Logger] = [CSVLogger(save_dir=str(run_dir), name="", version="")]
+    loggers: list[Logger] = [RunDirCSVLogger(save_dir=str(run_dir), name="", version="")]
     tracking = loaded.recipe.tracking
     if tracking.wandb:
         from lightning.pytorch.loggers import WandbLogger

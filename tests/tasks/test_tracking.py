@@ -40,3 +40,28 @@ def test_wandb_mode_environment_wins(
     assert wandb_logger._wandb_init["group"] == "r pose.epochs=2"
     assert wandb_logger._wandb_init["job_type"] == "shape_stage1"
     assert wandb_logger._wandb_init["config"]["tracking"]["project"] == "gce-test"
+
+
+def test_csv_logger_in_a_run_dir_with_gce_files_does_not_warn(tmp_path: Path) -> None:
+    import logging
+    import warnings
+
+    from gce.tasks.tracking import RunDirCSVLogger
+
+    (tmp_path / "recipe.yaml").write_text("name: x\n")
+    logger = RunDirCSVLogger(save_dir=str(tmp_path), name="", version="")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        logger.log_metrics({"loss": 1.0}, step=0)
+        logger.save()
+    assert (tmp_path / "metrics.csv").is_file()
+    record = logging.LogRecord(
+        "lightning.pytorch.utilities.rank_zero",
+        logging.INFO,
+        "",
+        0,
+        "💡 Tip: For seamless cloud uploads and versioning, try installing litmodels",
+        None,
+        None,
+    )
+    assert not logging.getLogger("lightning.pytorch.utilities.rank_zero").filter(record)

@@ -18,6 +18,7 @@ import torch
 
 from gce.config.recipe_schema import PoseConfig
 from gce.config.wiring import check_built, component_label, wire_pose
+from gce.console import console as make_console
 from gce.errors import RecipeError, UserError
 from gce.pipeline.runner import LAST_CHECKPOINT, Stage, StageContext
 from gce.registry import Registry
@@ -197,8 +198,6 @@ class PoseStage(Stage):
         The tables are computed from the written result files, so ``gce evaluate`` on
         ``out_dir/results`` prints exactly the same numbers.
         """
-        from rich.console import Console
-
         from gce.metrics.curves import plot_curves
         from gce.metrics.evaluate import evaluate_path
         from gce.metrics.tables import rich_table, write_tables
@@ -224,7 +223,7 @@ class PoseStage(Stage):
         tester.test(task, datamodule=datamodule, verbose=False)
         evaluation = self.loaded.recipe.evaluation
         variant = None if evaluation.iou == "both" else evaluation.iou
-        console = Console(stderr=True)
+        console = make_console(stderr=True)
         for index, result in enumerate(
             evaluate_path(task.results_dir, evaluation.protocol, iou=variant, curves=True)
         ):
