@@ -228,19 +228,37 @@ def _autoload_enabled() -> bool:
     return os.environ.get(AUTOLOAD_ENV, "1").strip().lower() not in {"0", "false", "no", "off"}
 
 
+_installed: dict[str, list[tuple[metadata.EntryPoint, str, str]]] | None = None
+
+
 def _installed_entries(group: str) -> list[tuple[metadata.EntryPoint, str, str]]:
-    found = []
-    seen: set[tuple[str, str, str]] = set()
-    for entry_point in metadata.entry_points(group=group):
-        dist = entry_point.dist
-        dist_name = dist.metadata["Name"] if dist is not None else "<unknown>"
-        version = dist.version if dist is not None else "?"
-        key = (entry_point.name, entry_point.value, _normalise(dist_name))
-        if key in seen:  # one distribution visible twice on sys.path (editable installs)
-            continue
-        seen.add(key)
-        found.append((entry_point, dist_name, version))
-    return found
+    """The installed entry points of ``group`` with their distribution's name and version.
+
+    All distributions are scanned once per process (until :func:`clear_cache`), and only
+    those declaring an entry point in a gce group have their metadata read: reading every
+    installed distribution's metadata costs a large share of ``gce config``'s time.
+    """
+    global _installed
+    if _installed is None:
+        _installed = {name: [] for name in GROUPS}
+        seen: set[tuple[str, str, str, str]] = set()
+        for dist in metadata.distributions():
+            points = [ep for ep in dist.entry_points if ep.group in _installed]
+            if not points:
+                continue
+            dist_name, version = dist.metadata["Name"], dist.version
+            for entry_point in points:
+                key = (
+                    entry_point.group,
+                    entry_point.name,
+                    entry_point.value,
+                    _normalise(dist_name),
+                )
+                if key in seen:  # one distribution visible twice on sys.path (editable installs)
+                    continue
+                seen.add(key)
+                _installed[entry_point.group].append((entry_point, dist_name, version))
+    return list(_installed[group])
 
 
 def _normalise(distribution: str) -> str:
@@ -577,5 +595,10 @@ def get_registry(enabled_distributions: Iterable[str] = ()) -> Registry:
 
 
 def clear_cache() -> None:
-    """Forget cached registries (after installing a plugin in the same process, or in tests)."""
+    """Forget cached registries and the entry-point scan.
+
+    Call it after installing a plugin in the same process (or in tests).
+    """
+    global _installed
     _default.clear()
+    _installed = None

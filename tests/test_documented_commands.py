@@ -1,0 +1,182 @@
+"""Every ``gce ...`` command printed in README.md, docs/ and the plugin READMEs is exercised.
+
+A command in a fenced code block is collected (``\\`` continuations joined, trailing
+``# comments`` dropped) and must have an entry in :data:`PLAN` saying how the suite runs it:
+
+- ``as_is``: run as printed, with ``ROOT`` (a dataset root) and output files pointed at
+  temporary paths;
+- ``tiny``: run with the one list of tiny-size overrides (:data:`helpers.tiny_recipes.TINY`)
+  appended, on the session's SynthCat;
+- ``dry_run``: a sweep of many trainings, run with ``--dry-run`` (every grid point validated);
+- ``validate``: a long run or one that needs real data, weights or a GPU, validated with
+  ``gce config`` on the same recipe and overrides;
+- ``elsewhere``: run by the named test;
+- ``skip``: not run, with the reason.
+
+A command neither planned nor skipped fails :func:`test_every_documented_command_is_planned`,
+and a plan entry whose command no page prints any more fails it too.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from gce.cli import main
+from helpers.tiny_recipes import TINY
+
+REPO = Path(__file__).resolve().parents[1]
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+PAGES += sorted((REPO / "plugins").glob("*/README.md"))
+COMMAND = re.compile(r"^(?:\$ )?(?:[A-Z_]+=\S+ )*(gce .*)$")
+
+_LONG = "long run (many trainings on the full demo recipe)"
+_BENCH = "a benchmark (minutes to hours); tests/bench/test_bench.py runs gce bench --quick"
+_COMPARE = (
+    "needs the sweep folders of the commands above; tests/experiments/test_compare.py runs "
+    "gce compare on generated runs"
+)
+PLAN: dict[str, tuple[str, str]] = {
+    # README.md
+    "gce fit recipes/housecat.yaml pose.epochs=10 pose.fusion.name=gce_value tracking.wandb=true": (
+        "validate",
+        "needs HouseCat6D and DINOv2 weights; the recipe runs at tiny size in "
+        "tests/test_recipes_smoke.py",
+    ),
+    "gce fit recipes/synthcat.yaml '~pose.prior' 'pose.prior={name: none}' '~pose.fusion' "
+    "'pose.fusion={name: none, feature_dim: 128}'": ("tiny", ""),
+    # docs/ablation.md
+    "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
+    "pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,"
+    "instance_semantic --seeds 0,1 --jobs 2 --name ablation-priors": ("dry_run", _LONG),
+    "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
+    "pose.prior.name=none '~pose.fusion' 'pose.fusion={name: none, feature_dim: 128}' "
+    "--seeds 0,1 --jobs 2 --name ablation-row0": ("dry_run", _LONG),
+    "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
+    "pose.fusion.name=gce_key,gce_value --seeds 0,1 --jobs 2 --name ablation-tokens-parts": (
+        "dry_run",
+        _LONG,
+    ),
+    "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
+    "'~pose.image_encoder' 'pose.image_encoder={name: vit_demo, image_size: 112}' "
+    "pose.prior.semantic_dim=96 pose.fusion.name=gce_key,gce_value --seeds 0,1 --jobs 2 "
+    "--name ablation-tokens-vit": ("dry_run", _LONG),
+    "gce compare runs/sweeps/ablation-row0 runs/sweeps/ablation-priors --out "
+    "runs/ablation/priors": ("skip", _COMPARE),
+    "gce compare runs/sweeps/ablation-tokens-parts --out runs/ablation/tokens-parts": (
+        "skip",
+        _COMPARE,
+    ),
+    "gce compare runs/sweeps/ablation-tokens-vit --out runs/ablation/tokens-vit": (
+        "skip",
+        _COMPARE,
+    ),
+    # docs/datasets.md
+    "gce data check ROOT --format housecat6d": ("as_is", ""),
+    "gce data stats ROOT": ("as_is", ""),
+    "gce data show ROOT --split test --index 0 --out gt.png": ("as_is", ""),
+    # docs/experiments.md
+    "gce sweep recipes/synthcat.yaml pose.fusion.name=gce_key,gce_value --seeds 0,1": (
+        "dry_run",
+        _LONG,
+    ),
+    "gce compare runs/sweeps/synthcat-1a2b3c4d --out results/fusion": ("skip", _COMPARE),
+    # docs/performance.md
+    "gce bench": ("skip", _BENCH),
+    "gce bench --config demo": ("skip", _BENCH),
+    "gce bench --config my_recipe.yaml": ("skip", _BENCH + "; my_recipe.yaml is the reader's"),
+    "gce bench --device cuda --out docs/benchmarks/bench-paper-h100-DATE.json": (
+        "skip",
+        "needs a GPU",
+    ),
+    "gce bench --measures inference,train_step": ("skip", _BENCH),
+    "gce bench --profile": ("skip", _BENCH),
+    "gce bench --threads 1 --clock cpu": ("skip", _BENCH),
+    "gce bench --quick --in-process": ("elsewhere", "tests/bench/test_bench.py"),
+    "gce bench --config paper --threads 1 --clock cpu --repeat 1 --in-process --profile "
+    "--data-root /tmp/gce-bench-data/synthcat-1096x852 --out "
+    "docs/benchmarks/bench-paper-cpu-2026-12-18.json": ("skip", _BENCH),
+    "gce bench --config demo --threads 1 --clock cpu --repeat 2 --in-process --profile "
+    "--data-root data/synthcat --out docs/benchmarks/bench-demo-cpu-2026-12-18.json": (
+        "skip",
+        _BENCH,
+    ),
+    # docs/plugins.md and plugins/gce-plugin-example/README.md
+    "gce plugins --group gce.fusions": ("as_is", ""),
+    "gce fit recipes/synthcat.yaml '~pose.point_encoder' 'pose.point_encoder={name: radial_mlp}' "
+    "'~pose.fusion' 'pose.fusion={name: semantic_gate}' pose.network.image_feature_dim=80": (
+        "elsewhere",
+        "tests/test_plugin_guide.py",
+    ),
+    "gce fit recipes/synthcat.yaml '~pose.fusion' 'pose.fusion={name: gated_pool}'": (
+        "tiny",
+        "",
+    ),
+}
+
+
+def documented_commands() -> dict[str, str]:
+    """Command -> ``page:line`` of its first appearance in a fenced code block."""
+    found: dict[str, str] = {}
+    for page in PAGES:
+        in_block, pending, start = False, "", 0
+        for number, line in enumerate(page.read_text().splitlines(), 1):
+            text = line.strip()
+            if text.startswith("```"):
+                in_block, pending = not in_block, ""
+                continue
+            if not in_block:
+                continue
+            if pending:
+                pending += " " + text.rstrip("\\").strip()
+            elif match := COMMAND.match(text):
+                pending, start = match[1].rstrip("\\").strip(), number
+            else:
+                continue
+            if text.endswith("\\"):
+                continue
+            command = re.sub(r"\s+#.*$", "", pending).strip()
+            command = re.sub(r"\s+", " ", command)
+            found.setdefault(command, f"{page.relative_to(REPO)}:{start}")
+            pending = ""
+    return found
+
+
+def test_every_documented_command_is_planned() -> None:
+    documented = documented_commands()
+    unplanned = {c: where for c, where in documented.items() if c not in PLAN}
+    assert unplanned == {}, "add these commands to PLAN (run them, or skip with a reason)"
+    stale = sorted(set(PLAN) - set(documented))
+    assert stale == [], "these PLAN entries are printed on no page any more"
+    for command, (mode, reason) in PLAN.items():
+        assert mode in {"as_is", "tiny", "dry_run", "validate", "elsewhere", "skip"}, command
+        assert mode in {"as_is", "tiny"} or reason, f"{command}: say why it is not run"
+        if mode == "elsewhere":
+            assert (REPO / reason).is_file(), f"{command}: {reason} does not exist"
+
+
+def _argv(command: str, root: Path, out: Path) -> list[str]:
+    replace = {"ROOT": str(root), "gt.png": str(out / "gt.png")}
+    return [replace.get(word, word) for word in shlex.split(command)[1:]]
+
+
+RUN = [c for c, (mode, _) in PLAN.items() if mode in {"as_is", "tiny", "dry_run", "validate"}]
+
+
+@pytest.mark.parametrize("command", RUN)
+def test_documented_command_runs(command: str, synthcat_root: Path, tmp_path: Path) -> None:
+    mode, _ = PLAN[command]
+    if "gated_pool" in command:
+        pytest.importorskip("gce_plugin_example")
+    argv = _argv(command, synthcat_root, tmp_path)
+    runs = f"paths.runs={tmp_path / 'runs'}"
+    if mode == "tiny":
+        argv += [*TINY, runs, f"data.root={synthcat_root}", "data.generate=null"]
+    elif mode == "dry_run":
+        argv = [*argv[:2], runs, *argv[2:], "--dry-run"]
+    elif mode == "validate":
+        argv = ["config", *argv[1:]]
+    assert main(argv) == 0, f"{' '.join(argv)} failed"
