@@ -41,10 +41,11 @@ import torch
 import yaml
 from torch import Tensor, nn
 
+from gce import registry as _registry
 from gce.config.schema import validate_dataclass
 from gce.errors import PluginError
 from gce.models.interfaces import Component, Fusion, ImageEncoder, PointEncoder, Prior, PriorOutput
-from gce.registry import PluginSpec, check_plugin_api, declared_widths, get_registry
+from gce.registry import PluginSpec, check_plugin_api, declared_widths
 
 _GROUP_OF: dict[type, str] = {  # abstract interfaces, used with issubclass
     ImageEncoder: "gce.encoders",
@@ -255,7 +256,7 @@ def check_component(
     spec = PluginSpec.from_class(cls)
     if name is not None:
         group = _GROUP_OF[interface]
-        registry = get_registry()
+        registry = _registry.get_registry()  # looked up now: tests may swap it
         try:
             spec = registry.spec(group, name, distribution)
             registered = registry.get(group, name, distribution)

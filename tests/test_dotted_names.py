@@ -16,6 +16,7 @@ import tomllib
 from gce import cli
 from gce.delivery.export import ShapeBankProvider
 from gce.pipeline.runner import STAGES
+from gce.registry import PluginSpec
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,7 +40,10 @@ def entry_points() -> list[tuple[str, str]]:
 
 @pytest.mark.parametrize(("name", "target"), entry_points(), ids=[n for n, _ in entry_points()])
 def test_pyproject_entry_point_resolves(name: str, target: str) -> None:
-    assert resolve(target) is not None
+    found = resolve(target)
+    assert found is not None
+    if isinstance(found, PluginSpec):  # a declaration: its implementation uses its config
+        assert found.load().Config is found.config
 
 
 def verbs() -> list[tuple[str, cli.Verb]]:

@@ -13,6 +13,7 @@ class FlakyFusion(Fusion):
     """Validates like any fusion, then raises in ``__init__``."""
 
     consumes_prior = False
+    plugin_api = ">=1,<2"
 
     @dataclasses.dataclass
     class Config:

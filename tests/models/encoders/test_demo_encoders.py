@@ -14,6 +14,13 @@ from gce.models.encoders.vit import TOKEN_TYPES
 from gce.testing import check_image_encoder
 
 ENTRY_POINTS = {  # what pyproject.toml declares for these encoders (group gce.encoders)
+    "dinov2_vits14": "gce.config.components.encoders:DINOV2_VITS14",
+    "dinov2_vitb14": "gce.config.components.encoders:DINOV2_VITB14",
+    "dinov2_vitl14": "gce.config.components.encoders:DINOV2_VITL14",
+    "vit_demo": "gce.config.components.encoders:VIT_DEMO",
+    "synthcat_parts": "gce.config.components.encoders:SYNTHCAT_PARTS",
+}
+CLASSES = {
     "dinov2_vits14": "gce.models.encoders.dinov2:DINOv2ViTS14",
     "dinov2_vitb14": "gce.models.encoders.dinov2:DINOv2ViTB14",
     "dinov2_vitl14": "gce.models.encoders.dinov2:DINOv2ViTL14",
@@ -40,7 +47,7 @@ def test_synthcat_parts_passes_contract(declared_registry) -> None:
 
 
 def test_declared_entry_points_resolve_to_the_encoder_classes(declared_registry) -> None:
-    for name, target in ENTRY_POINTS.items():
+    for name, target in CLASSES.items():
         cls = declared_registry.get("gce.encoders", name)
         assert f"{cls.__module__}:{cls.__qualname__}" == target
 
