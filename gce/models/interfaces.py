@@ -9,7 +9,15 @@ A component is an ``nn.Module`` subclass with
   round trip);
 - the attributes and ``forward`` contract of its group, stated below;
 - ``example_inputs(batch_size)``: tensors that satisfy the contract, used by
-  :mod:`gce.testing` for the plugin contract checks.
+  :mod:`gce.testing` for the plugin contract checks;
+- for a third-party component, ``plugin_api``: the range of gce plugin APIs it was written for
+  (e.g. ``">=1,<2"``; :data:`gce.registry.PLUGIN_API_VERSION`).
+
+The widths an interface exchanges (``out_dim``, ``feature_dim``, ``global_feature_dim``,
+``semantic_dim``, ``min_points``, ...; :data:`gce.registry.INTERFACE_WIDTHS`) are attributes of
+the built component and are declared, from the config, by the component's
+:class:`gce.registry.PluginSpec` (docs/plugins.md); the pose network checks every output
+against its contract through :func:`run_component`.
 
 The contracts (B = batch, N = observed points, K = keypoints, I = prior points):
 
