@@ -93,5 +93,6 @@ def fake_stage_recipe(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_regi
         "pose:\n  seed: 5\n  image_encoder: {name: fake_points}\n"
         "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
         "  fusion: {name: fake_fusion}\n"
+        "  network: {feature_dim: 8, image_feature_dim: 4}\n"  # the fakes' widths: 4 + 4, 8
     )
     return recipe, data, tmp_path / "runs.log"

@@ -52,7 +52,7 @@ def test_config_prints_resolved_recipe(
         "seed: 4\ndescription: seed ${seed}\npose:\n"
         "  image_encoder: {name: fake_points}\n"
         "  point_encoder: {name: fake_points}\n  prior: {name: fake_prior}\n"
-        "  fusion: {name: fake_fusion}\n"
+        "  fusion: {name: fake_fusion}\n  network: {feature_dim: 8, image_feature_dim: 4}\n"
     )
     assert cli.main(["config", str(recipe), "pose.epochs=2", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out

@@ -166,13 +166,21 @@ def _argv(command: str, root: Path, out: Path) -> list[str]:
 RUN = [c for c, (mode, _) in PLAN.items() if mode in {"as_is", "tiny", "dry_run", "validate"}]
 
 
+@pytest.fixture(scope="module")
+def shared_runs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One runs folder for the tiny fits: their shape stages are equal, so they train once."""
+    return tmp_path_factory.mktemp("documented") / "runs"
+
+
 @pytest.mark.parametrize("command", RUN)
-def test_documented_command_runs(command: str, synthcat_root: Path, tmp_path: Path) -> None:
+def test_documented_command_runs(
+    command: str, synthcat_root: Path, tmp_path: Path, shared_runs: Path
+) -> None:
     mode, _ = PLAN[command]
     if "gated_pool" in command:
         pytest.importorskip("gce_plugin_example")
     argv = _argv(command, synthcat_root, tmp_path)
-    runs = f"paths.runs={tmp_path / 'runs'}"
+    runs = f"paths.runs={shared_runs if mode == 'tiny' else tmp_path / 'runs'}"
     if mode == "tiny":
         argv += [*TINY, runs, f"data.root={synthcat_root}", "data.generate=null"]
     elif mode == "dry_run":

@@ -42,7 +42,7 @@ shape_stage2:
   point_encoder:
 """
     + POINTS
-    + """  prior: {{name: instance_semantic, semantic_dim: 8}}
+    + """  prior: {{name: instance_semantic, semantic_dim: 24}}  # the vit_demo width
   fusion:
     name: gce_key
     feature_dim: 32

@@ -216,6 +216,7 @@ def test_typo_in_a_grid_value_fails_before_anything_launches(tmp_path: Path, fak
         f"stages: [pose]\npaths: {{runs: {tmp_path / 'runs'}}}\npose:\n"
         "  image_encoder: {name: fake_points}\n  point_encoder: {name: fake_points}\n"
         "  prior: {name: fake_prior}\n  fusion: {name: fake_fusion}\n"
+        "  network: {feature_dim: 8, image_feature_dim: 4}\n"
     )
     with pytest.raises(RecipeError) as error:
         Sweep(recipe, ["pose.fusion.name=fake_fusion,fake_fuson"], seeds=[0, 1])
