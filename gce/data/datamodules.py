@@ -359,7 +359,7 @@ class SynthCatDataModule(PoseDataModule):
     Config = SynthCatConfig
 
     @classmethod
-    def prepare(cls, config: Config, log: Any = print) -> None:
+    def prepare(cls, config: SynthCatConfig, log: Any = print) -> None:
         """Generate SynthCat into ``config.root`` when the recipe asks for it."""
         options = config.generate
         if options is None:

@@ -256,12 +256,12 @@ def run_component(
 
     info = getattr(component, "gce_plugin_info", None)
     third_party = info is not None and not info.builtin
-    who = (
-        f"{role} '{info.name}' from distribution '{info.distribution}' {info.version} "
-        f"({info.target})"
-        if third_party
-        else f"built-in {role} {type(component).__name__}"
-    )
+    who = f"built-in {role} {type(component).__name__}"
+    if info is not None and third_party:
+        who = (
+            f"{role} '{info.name}' from distribution '{info.distribution}' {info.version} "
+            f"({info.target})"
+        )
     try:
         output = component(*inputs)
     except UserError:

@@ -37,7 +37,7 @@ class RandomViTDemo(ViTTokenEncoder):
 
     pretrained = False
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: RandomViTDemoConfig) -> None:
         super().__init__(config)
         self.resolve_token_type(config.token_type)
         arch = ViTArch(
@@ -74,7 +74,7 @@ class SynthCatPartsOracle(ImageEncoder):
     token_types = TOKEN_TYPES
     pretrained = False
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: SynthCatPartsConfig) -> None:
         super().__init__(config)
         if config.num_parts < 1 or config.dim < 2 or config.patch_size < 1:
             raise UserError(

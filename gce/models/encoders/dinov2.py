@@ -150,7 +150,7 @@ class DINOv2Encoder(ViTTokenEncoder):
 
     Config = DINOv2Config
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: DINOv2Config) -> None:
         super().__init__(config)
         if self.variant not in DINOV2_ARCHS:
             raise TypeError("build a DINOv2 variant class (DINOv2ViTS14, ...), not the base")
