@@ -104,6 +104,15 @@ PLAN: dict[str, tuple[str, str]] = {
         "skip",
         _BENCH,
     ),
+    # docs/scale-out.md
+    "gce fit recipes/housecat.yaml --print-config": ("as_is", ""),
+    "gce fit my_run.yaml": ("skip", "my_run.yaml is the reader's (housecat + trainer/ddp): GPUs"),
+    "gce sweep recipes/housecat.yaml 'pose.fusion=key:{name: gce_key},value:{name: gce_value}' "
+    "--seeds 0,1,2 --launcher slurm --launcher-config my_cluster.yaml": (
+        "elsewhere",
+        "tests/experiments/test_sweep_slurm.py",  # submitit's local executor; no cluster here
+    ),
+    "gce compare runs/sweeps/<name>": ("skip", _COMPARE),
     # docs/plugins.md and plugins/gce-plugin-example/README.md
     "gce plugins --group gce.fusions": ("as_is", ""),
     "gce fit recipes/synthcat.yaml '~pose.point_encoder' 'pose.point_encoder={name: radial_mlp}' "
