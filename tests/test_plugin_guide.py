@@ -10,7 +10,7 @@ would cost tens of seconds and touch the shared environment.
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import re
 import sys
 from collections.abc import Iterator
@@ -72,11 +72,10 @@ def installed_guide_plugin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> I
         )
     )
     monkeypatch.syspath_prepend(str(root / "src"))
-    monkeypatch.syspath_prepend(str(root / "tests"))
     registry.clear_cache()
     yield root
     registry.clear_cache()
-    for name in [m for m in sys.modules if m.split(".")[0] in ("my_gce_plugin", "test_contract")]:
+    for name in [m for m in sys.modules if m.split(".")[0] == "my_gce_plugin"]:
         del sys.modules[name]
 
 
@@ -106,7 +105,11 @@ def test_guide_plugin_imports_only_documented_gce_names() -> None:
 def test_guide_plugin_passes_its_contract_tests(installed_guide_plugin: Path) -> None:
     info = registry.get_registry().info("gce.fusions", "semantic_gate")
     assert (info.distribution, info.version) == ("my-gce-plugin", "0.1.0")
-    contract = importlib.import_module("test_contract")
+    path = installed_guide_plugin / "tests" / "test_contract.py"
+    spec = importlib.util.spec_from_file_location("my_gce_plugin_contract", path)
+    assert spec is not None and spec.loader is not None
+    contract = importlib.util.module_from_spec(spec)  # by path: other test_contract modules exist
+    spec.loader.exec_module(contract)
     contract.test_radial_mlp_contract()
     contract.test_semantic_gate_contract()
 
