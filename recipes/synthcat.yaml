@@ -23,6 +23,9 @@ data:
                                    # category's held-out instance (an absent class scores 0)
     width: 320                     # frame size (HouseCat6D: 1096 x 852)
     height: 240
+    difficulty:                    # partial observation (docs/synthcat.md): occluders,
+      preset: moderate             # truncation, glass without depth, 1.5x sensor noise;
+                                   # labels record each instance's visible fraction
   batch_size: 16                   # paper: 36
   eval_batch_size: 32
   num_workers: 0                   # 2 cores: loading in the training process is fastest

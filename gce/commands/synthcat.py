@@ -1,15 +1,17 @@
-"""``gce data synth``: generate a SynthCat dataset in the HouseCat6D layout (docs/datasets.md).
+"""``gce data synth``: generate a SynthCat dataset in the HouseCat6D layout (docs/synthcat.md).
 
 Example::
 
     gce data synth --out data/synthcat --scenes 8 --frames-per-scene 20 \
-        --instances-per-category 4 --heldout-per-category 2 --seed 0 --workers 2
+        --instances-per-category 4 --heldout-per-category 2 --seed 0 --workers 2 \
+        --difficulty moderate
 """
 
 from __future__ import annotations
 
 import argparse
 
+from gce.data.synthcat.difficulty import PRESETS
 from gce.data.synthcat.shapes import CATEGORIES
 from gce.data.synthcat.writer import generate
 from gce.errors import UserError
@@ -72,6 +74,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write exact depth (rounded to mm) without sensor noise and holes",
     )
     parser.add_argument(
+        "--difficulty",
+        choices=sorted(PRESETS),
+        default="clean",
+        help="partial-observation preset: clean (sensor noise only, the default), moderate "
+        "(occluders, truncation, glass without depth, 1.5x noise) or hard; each label records "
+        "every instance's visible fraction (visib_fract)",
+    )
+    parser.add_argument(
         "--force",
         action="store_true",
         help="replace a different dataset in --out (deletes its scene folders and models)",
@@ -105,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         test_scenes=args.test_scenes,
         objects_per_scene=(lo, hi),
         depth_noise=not args.no_depth_noise,
+        difficulty=args.difficulty,
         force=args.force,
         progress=not args.no_progress,
     )

@@ -39,6 +39,7 @@ from gce.data.datasets import (
 )
 from gce.data.reader import DatasetReader
 from gce.data.sample import SampleConfig
+from gce.data.synthcat.difficulty import DifficultyConfig
 from gce.errors import DataError
 
 __all__ = [
@@ -447,6 +448,8 @@ class SynthGenerateConfig:
         objects_per_scene: Range of objects per scene.
         seed: Dataset seed (the same options always give byte-identical files).
         workers: Parallel worker processes.
+        difficulty: Occluders, truncation, transparent depth and noise: a preset (``clean``,
+            ``moderate``, ``hard``) and optional per-field overrides (``docs/synthcat.md``).
     """
 
     scenes: int = 8
@@ -462,6 +465,7 @@ class SynthGenerateConfig:
     objects_per_scene: tuple[int, int] = (4, 6)
     seed: int = 0
     workers: int = 0
+    difficulty: DifficultyConfig = dataclasses.field(default_factory=DifficultyConfig)
 
 
 class SynthCatDataModule(PoseDataModule):
@@ -505,6 +509,7 @@ class SynthCatDataModule(PoseDataModule):
             objects_per_scene=cast(tuple[int, int], tuple(options.objects_per_scene)),
             seed=options.seed,
             workers=options.workers,
+            difficulty=options.difficulty,
             progress=True,
         )
         log(f"SynthCat (synthetic data) at {summary.root}: {summary.frames} frames")

@@ -13,7 +13,8 @@ See docs/reference-behaviour.md#housecat6d-layout.
         instance/XXXXXX.png        instance id in channel 2 (red)
         labels/XXXXXX_label.pkl    class_ids (1..10), instance_ids, bboxes [y1,x1,y2,x2],
                                    rotations, translations (m), gt_scales (metric extents),
-                                   model_list (optional; else from meta.txt)
+                                   model_list (optional; else from meta.txt),
+                                   visib_fract (SynthCat only: visible fraction per object)
         intrinsics.txt             3×3 K
         meta.txt                   "<instance_id> <class_id> <category>-<name>" per line
         parts/XXXXXX.png           (SynthCat only) part-id map, read when asked for
@@ -213,6 +214,14 @@ class HouseCat6D(DatasetReader):
                 f"{path}: label arrays differ in length: {lengths}; every key holds one entry "
                 "per object. Re-generate the label file, or run `gce data check` on the root."
             )
+        visib = labels.get("visib_fract")  # SynthCat's extra key; real HouseCat6D has none
+        if visib is not None:
+            visib = np.asarray(visib, dtype=np.float64).reshape(-1)
+            if len(visib) != n or not np.all((visib >= 0) & (visib <= 1)):
+                raise DataError(
+                    f"{path}: 'visib_fract' must hold one visible fraction in [0, 1] per "
+                    f"object ({n}), got {visib.tolist()}. Re-generate the dataset."
+                )
         model_list = labels.get("model_list")
         meta = None if model_list is not None else self.meta(scene)
         instances = []
@@ -245,6 +254,7 @@ class HouseCat6D(DatasetReader):
                     size=_entry(labels, "gt_scales", i, (3,), path),
                     model_id=model_id,
                     gt_index=i,
+                    visib_fract=None if visib is None else float(visib[i]),
                 )
             )
         return instances

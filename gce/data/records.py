@@ -58,6 +58,10 @@ class InstanceLabel:
             HouseCat6D, whose meshes are metric).
         score: Detection score (1.0 for ground truth used as oracle detection).
         gt_index: Index of this instance in the frame's GT list, or -1 for a detection.
+        visib_fract: Visible fraction in [0, 1] (visible mask pixels over the pixels of the
+            unoccluded render, as BOP's ``visib_fract``), or None when the dataset does not
+            give it: SynthCat labels carry it; the real HouseCat6D and NOCS labels do not, and
+            computing it would need a per-frame render of every model (not done).
     """
 
     mask_value: int
@@ -70,6 +74,7 @@ class InstanceLabel:
     model_scale: float = 1.0
     score: float = 1.0
     gt_index: int = -1
+    visib_fract: float | None = None
 
 
 @dataclasses.dataclass

@@ -38,6 +38,7 @@ _SHAPES: dict[str, tuple[str, tuple[int, ...]]] = {
     "gt_RTs": ("G", (4, 4)),
     "gt_scales": ("G", (3,)),
     "gt_handle_visibility": ("G", ()),
+    "gt_visib_fract": ("G", ()),
     "pred_class_ids": ("P", ()),
     "pred_RTs": ("P", (4, 4)),
     "pred_scales": ("P", (3,)),
@@ -47,7 +48,8 @@ _SHAPES: dict[str, tuple[str, tuple[int, ...]]] = {
 
 _FIX = (
     "Each result pickle must hold one dict in the standard NOCS/AG-Pose format: gt_class_ids "
-    "(G,), gt_RTs (G,4,4), gt_scales (G,3), optional gt_handle_visibility (G,), pred_class_ids "
+    "(G,), gt_RTs (G,4,4), gt_scales (G,3), optional gt_handle_visibility (G,) and "
+    "gt_visib_fract (G,) (visible fraction in [0, 1]), pred_class_ids "
     "(P,), pred_RTs (P,4,4), pred_scales (P,3), pred_scores (P,), optional pred_bboxes (P,4)."
 )
 
@@ -70,6 +72,8 @@ class ImageResult:
         pred_RTs: (P, 4, 4) predicted transforms.
         pred_scales: (P, 3) predicted box extents.
         pred_scores: (P,) ranking scores.
+        gt_visib_fract: (G,) float64 visible fraction of each GT in [0, 1], or None when the
+            file has none (older files, other methods' files, datasets without it).
     """
 
     source: str
@@ -81,6 +85,7 @@ class ImageResult:
     pred_RTs: np.ndarray  # noqa: N815 - the standard result key
     pred_scales: np.ndarray
     pred_scores: np.ndarray
+    gt_visib_fract: np.ndarray | None = None
 
 
 def _as_array(value: Any, source: str, key: str) -> np.ndarray:
@@ -203,7 +208,7 @@ def validate_result(
     if missing:
         raise UserError(f"{source}: missing key(s) {', '.join(map(repr, missing))}. {_FIX}")
     arrays = {key: _as_array(data[key], source, key) for key in REQUIRED_KEYS}
-    for key in ("gt_handle_visibility", "pred_bboxes"):
+    for key in ("gt_handle_visibility", "gt_visib_fract", "pred_bboxes"):
         if data.get(key) is not None:
             arrays[key] = _as_array(data[key], source, key)
     counts = {
@@ -221,6 +226,14 @@ def validate_result(
         _warn_not_finite(arrays[key], source, key)
     _warn_singular(arrays["gt_RTs"], source, "gt_RTs")
     _warn_singular(arrays["pred_RTs"], source, "pred_RTs")
+    visib = arrays.get("gt_visib_fract")
+    if visib is not None:
+        visib = visib.astype(np.float64)
+        if not np.all((visib >= 0) & (visib <= 1)):
+            raise UserError(
+                f"{source}: key 'gt_visib_fract' must hold visible fractions in [0, 1], got "
+                f"{visib.tolist()}. Drop the key if the visibility is unknown."
+            )
     boxes = arrays.get("pred_bboxes")
     if boxes is not None and boxes.size and np.any(np.all(boxes == 0, axis=1)):
         warnings.warn(
@@ -239,6 +252,7 @@ def validate_result(
         pred_RTs=arrays["pred_RTs"],
         pred_scales=arrays["pred_scales"],
         pred_scores=arrays["pred_scores"],
+        gt_visib_fract=visib,
     )
 
 
@@ -301,12 +315,12 @@ def result_to_dict(result: ImageResult) -> dict[str, np.ndarray]:
         result: Validated result.
 
     Returns:
-        Dict with the standard keys (numpy arrays).
+        Dict with the standard keys (numpy arrays); ``gt_visib_fract`` only when known.
     """
     return {
         field.name: getattr(result, field.name)
         for field in dataclasses.fields(result)
-        if field.name != "source"
+        if field.name != "source" and getattr(result, field.name) is not None
     }
 
 

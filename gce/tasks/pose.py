@@ -304,6 +304,10 @@ def image_result(
         predictions: Camera-frame predictions with ``category``, ``score``, ``rotation``,
             ``translation``, ``size``.
         handle_visibility: Per-GT mug handle visibility (NOCS; None: all visible).
+
+    Returns:
+        The standard keys, plus ``gt_visib_fract`` (G,) when every GT knows its visible
+        fraction (:attr:`~gce.data.records.InstanceLabel.visib_fract`).
     """
     if handle_visibility is None:
         handle_visibility = [1] * len(ground_truth)
@@ -334,7 +338,7 @@ def image_result(
         if predictions
         else ((), ())
     )
-    return {
+    result = {
         "gt_class_ids": np.array([g.category + 1 for g in ground_truth], dtype=np.int32),
         "gt_RTs": np.array(gt_rt, dtype=np.float64).reshape(-1, 4, 4),
         "gt_scales": np.array(gt_scales, dtype=np.float64).reshape(-1, 3),
@@ -344,3 +348,7 @@ def image_result(
         "pred_scales": np.array(pred_scales, dtype=np.float64).reshape(-1, 3),
         "pred_scores": np.array([p["score"] for p in predictions], dtype=np.float64),
     }
+    visib = [getattr(g, "visib_fract", None) for g in ground_truth]
+    if all(v is not None for v in visib):  # the optional visibility entry (SynthCat labels)
+        result["gt_visib_fract"] = np.array(visib, dtype=np.float64)
+    return result

@@ -1,39 +1,45 @@
-"""SynthCat: the embedded procedural dataset, written in the HouseCat6D layout (docs/datasets.md).
+"""SynthCat: the embedded procedural dataset in the HouseCat6D layout (``docs/synthcat.md``).
 
 Ten HouseCat6D categories built procedurally (:mod:`.shapes`), placed on a textured table and
 ray cast into sensor-like RGB-D frames (:mod:`.scenes`), written exactly as HouseCat6D lays out
-its files (:mod:`.writer`), so the real HouseCat6D reader reads it. ``gce data synth`` is
-:mod:`.command`; other code and tests call :func:`generate`.
+its files (:mod:`.writer`), so the real HouseCat6D reader reads it. How partial the
+observations are (occluders, truncation, transparent depth, noise) is a
+:class:`~.difficulty.Difficulty` with named presets. ``gce data synth`` is
+:mod:`gce.commands.synthcat`; other code and tests call :func:`generate`.
+
+The names below are imported on first use, so that recipe validation can import
+:mod:`.difficulty` (a dataclass) without trimesh and OpenCV.
 """
 
-from gce.data.synthcat.shapes import (
-    CATEGORIES,
-    NUM_GLOBAL_PARTS,
-    PART_NAMES,
-    SYMMETRIC_CATEGORIES,
-    SynthShape,
-    build_instance,
-    global_part_id,
-)
-from gce.data.synthcat.writer import (
-    MANIFEST,
-    MODELS_DIR,
-    GenerationSummary,
-    SynthConfig,
-    generate,
-)
+from __future__ import annotations
 
-__all__ = [
-    "CATEGORIES",
-    "MANIFEST",
-    "MODELS_DIR",
-    "NUM_GLOBAL_PARTS",
-    "PART_NAMES",
-    "SYMMETRIC_CATEGORIES",
-    "GenerationSummary",
-    "SynthConfig",
-    "SynthShape",
-    "build_instance",
-    "generate",
-    "global_part_id",
-]
+import importlib
+from typing import Any
+
+_HOMES = {
+    "PRESETS": "difficulty",
+    "Difficulty": "difficulty",
+    "DifficultyConfig": "difficulty",
+    "resolve_difficulty": "difficulty",
+    "CATEGORIES": "shapes",
+    "NUM_GLOBAL_PARTS": "shapes",
+    "PART_NAMES": "shapes",
+    "SYMMETRIC_CATEGORIES": "shapes",
+    "SynthShape": "shapes",
+    "build_instance": "shapes",
+    "global_part_id": "shapes",
+    "MANIFEST": "writer",
+    "MODELS_DIR": "writer",
+    "GenerationSummary": "writer",
+    "SynthConfig": "writer",
+    "generate": "writer",
+}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'gce.data.synthcat' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"gce.data.synthcat.{home}"), name)

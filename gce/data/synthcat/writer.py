@@ -1,6 +1,6 @@
 """Write a SynthCat dataset in the HouseCat6D layout.
 
-See docs/reference-behaviour.md#housecat6d-layout.
+See docs/reference-behaviour.md#housecat6d-layout and docs/synthcat.md.
 
 Layout under the output root::
 
@@ -9,12 +9,14 @@ Layout under the output root::
                                    instances (never a held-out instance)
     test_scene1/ ...               test scenes, held-out instances only
     obj_models_small_size_final/<cat>/<cat>-<name>.obj (+ <cat>-<name>.parts.npy)
-    synthcat.json                  manifest: generator parameters, instance splits, completion
+    synthcat.json                  manifest: generator parameters (difficulty included),
+                                   instance splits, completion
 
 and inside each scene ``rgb/``, ``depth/`` (uint16 mm), ``instance/`` (id in the red channel),
 ``labels/XXXXXX_label.pkl``, ``intrinsics.txt``, ``meta.txt`` (no final newline),
 ``obj_pose_final/<model>.txt`` (object→table pose, 4×4) and the extra ``parts/XXXXXX.png``
-(global part ids, uint8), which readers of the real layout ignore.
+(global part ids, uint8), which readers of the real layout ignore. Labels carry the extra key
+``visib_fract`` (each instance's visible fraction, :mod:`gce.data.synthcat.difficulty`).
 
 Determinism: every random draw comes from a generator seeded by (seed, split, scene, frame),
 so the bytes written do not depend on the number of workers or on the order frames finish.
@@ -34,6 +36,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gce.data.synthcat.difficulty import (
+    Difficulty,
+    DifficultyConfig,
+    resolve_difficulty,
+)
 from gce.data.synthcat.scenes import (
     Frame,
     SceneLayout,
@@ -41,6 +48,7 @@ from gce.data.synthcat.scenes import (
     default_intrinsics,
     render_frame,
     sample_layout,
+    silhouette_casters,
 )
 from gce.data.synthcat.shapes import (
     CATEGORIES,
@@ -78,6 +86,9 @@ class SynthConfig:
         categories: Categories to generate, in HouseCat6D order; ids stay HouseCat6D's.
         objects_per_scene: (min, max) objects per scene (capped by the instances available).
         depth_noise: Sensor-like depth noise and holes.
+        val_heldout_per_category: See above.
+        difficulty: Occluders, truncation, transparent depth and noise level
+            (:class:`~gce.data.synthcat.difficulty.Difficulty`; default the ``clean`` preset).
     """
 
     scenes: int = 2
@@ -92,9 +103,11 @@ class SynthConfig:
     objects_per_scene: tuple[int, int] = (4, 7)
     depth_noise: bool = True
     val_heldout_per_category: int = 0
+    difficulty: Difficulty = field(default_factory=Difficulty)
 
     def validate(self) -> None:
         """Raise :class:`UserError` naming the first invalid parameter."""
+        self.difficulty.validate(CATEGORIES)
         unknown = [c for c in self.categories if c not in CATEGORIES]
         if unknown or not self.categories:
             raise UserError(
@@ -294,11 +307,18 @@ def _render_task(task: tuple[str, int]) -> tuple[str, int]:
     plan: ScenePlan = _STATE["plans"][scene_name]
     if _STATE["scene"] is None or _STATE["scene"][0] != scene_name:
         layout = scene_layout(config, plan, _STATE["shapes"])
-        _STATE["scene"] = (scene_name, layout, build_caster(layout))
-    _, layout, caster = _STATE["scene"]
+        _STATE["scene"] = (scene_name, layout, build_caster(layout), silhouette_casters(layout))
+    _, layout, caster, silhouettes = _STATE["scene"]
     K = default_intrinsics(*config.size)
     result = render_frame(
-        layout, caster, K, config.size, frame_rng(config, plan, frame), config.depth_noise
+        layout,
+        caster,
+        K,
+        config.size,
+        frame_rng(config, plan, frame),
+        config.depth_noise,
+        config.difficulty,
+        silhouettes,
     )
     write_frame(_STATE["root"] / scene_name, frame, result)
     return task
@@ -408,6 +428,7 @@ def generate(
     test_scenes: int = 1,
     objects_per_scene: tuple[int, int] = (4, 7),
     depth_noise: bool = True,
+    difficulty: str | Difficulty | DifficultyConfig | dict | None = None,
     force: bool = False,
     progress: bool = False,
 ) -> GenerationSummary:
@@ -433,6 +454,10 @@ def generate(
         test_scenes: Test scenes (held-out instances).
         objects_per_scene: (min, max) objects per scene.
         depth_noise: Sensor-like depth noise and holes.
+        difficulty: A preset name (``clean``, ``moderate``, ``hard``), a
+            :class:`~gce.data.synthcat.difficulty.DifficultyConfig` (preset + overrides), its
+            dict form or a resolved :class:`~gce.data.synthcat.difficulty.Difficulty`;
+            default ``clean``.
         force: Replace a different dataset found in ``out_dir``.
         progress: Show a rich progress bar.
 
@@ -460,6 +485,7 @@ def generate(
         objects_per_scene=(int(objects_per_scene[0]), int(objects_per_scene[1])),
         depth_noise=bool(depth_noise),
         val_heldout_per_category=int(val_heldout_per_category),
+        difficulty=resolve_difficulty(difficulty),
     )
     config.validate()
     root = Path(out_dir)
