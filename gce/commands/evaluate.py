@@ -1,12 +1,18 @@
 """The ``gce evaluate`` verb: score standard result pickles with a protocol.
 
 ``gce evaluate RESULTS --protocol nocs|housecat6d [--iou legacy|corrected] [--degrees 5,10]
-[--shifts 2,5] [--iou-thresholds 0.1,0.25,0.5,0.75] [--out DIR]``. RESULTS is a folder searched
+[--shifts 2,5] [--iou-thresholds 0.1,0.25,0.5,0.75] [--by visibility [--visibility-bins
+0,0.3,0.6,1]] [--out DIR]``. RESULTS is a folder searched
 recursively for ``*.pkl`` (sorted by path) or one file. Prints a table per IoU variant; with
 ``--out`` also writes ``metrics.md``, ``metrics.csv``, ``metrics.json`` and the
 ``curve_{iou,rotation,translation}.png`` plots. When several IoU variants are reported (the
 ``housecat6d`` default: legacy and corrected) the first uses those names and the others get a
 ``-<variant>`` suffix (``metrics-corrected.json``, ``curve_iou-corrected.png``).
+
+``--by visibility`` breaks every metric down by the GT's visible fraction (the result entry
+``gt_visib_fract``; :mod:`gce.metrics.visibility` states the binning rule): a second table per
+variant, ``by_visibility`` in ``metrics.json`` and ``metrics_by_visibility.csv``. Results
+without that entry still evaluate, and the breakdown says the data is absent.
 """
 
 from __future__ import annotations
@@ -52,6 +58,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--iou-thresholds", type=_numbers, help="3D IoU thresholds, e.g. 0.1,0.25,0.5,0.75"
     )
+    parser.add_argument(
+        "--by",
+        choices=("visibility",),
+        default=None,
+        help="break every metric down by the GT's visible fraction (result entry "
+        "gt_visib_fract; COCO area-range rule, see docs/evaluation.md)",
+    )
+    parser.add_argument(
+        "--visibility-bins",
+        type=_numbers,
+        default=None,
+        help="bin edges of --by visibility (default 0,0.3,0.6,1: [0,0.3) [0.3,0.6) [0.6,1])",
+    )
     parser.add_argument("--out", help="folder for metrics.md / .csv / .json and the AP curve plots")
     parser.add_argument(
         "--force",
@@ -68,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     errors = Console(stderr=True, soft_wrap=True)  # a wrapped file path cannot be copied
     if args.iou_thresholds is not None and any(not 0 <= t <= 1 for t in args.iou_thresholds):
         raise UserError(f"--iou-thresholds must lie in [0, 1], got {args.iou_thresholds}.")
+    if getattr(args, "visibility_bins", None) is not None and getattr(args, "by", None) is None:
+        raise UserError("--visibility-bins needs --by visibility.")
     with contextlib.ExitStack() as stack:
         if args.out is not None:
             stack.enter_context(output_folder(args.out, "evaluate", args.force))
@@ -77,8 +98,16 @@ def run(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace, console: Console, errors: Console) -> int:
     from gce.metrics.evaluate import evaluate_path
     from gce.metrics.results_io import EvaluationWarning
-    from gce.metrics.tables import rich_table, write_tables
+    from gce.metrics.tables import (
+        rich_table,
+        rich_visibility_table,
+        visibility_note,
+        write_tables,
+    )
+    from gce.metrics.visibility import DEFAULT_BINS
 
+    by = getattr(args, "by", None)
+    bins = (getattr(args, "visibility_bins", None) or DEFAULT_BINS) if by == "visibility" else None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", EvaluationWarning)
         results = evaluate_path(
@@ -89,6 +118,7 @@ def _evaluate(args: argparse.Namespace, console: Console, errors: Console) -> in
             shifts_cm=args.shifts,
             iou_thresholds=args.iou_thresholds,
             curves=args.out is not None,
+            visibility_bins=bins,
         )
     for warning in caught:
         if issubclass(warning.category, EvaluationWarning):
@@ -99,6 +129,12 @@ def _evaluate(args: argparse.Namespace, console: Console, errors: Console) -> in
             )
     for index, result in enumerate(results):
         console.print(rich_table(result))
+        if result.visibility is not None:
+            table = rich_visibility_table(result)
+            if table is None:
+                console.print(visibility_note(result), highlight=False)
+            else:
+                console.print(table)
         if args.out is not None:
             from gce.metrics.curves import plot_curves
 

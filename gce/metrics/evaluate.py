@@ -26,6 +26,7 @@ from gce.metrics import matching
 from gce.metrics.ap import average_precision
 from gce.metrics.protocols import IOU_POSE_THRESHOLD, Protocol, get_protocol
 from gce.metrics.results_io import EvaluationWarning, ImageResult, load_results, validate_result
+from gce.metrics.visibility import VisibilityBreakdown, breakdown, check_edges
 
 CURVE_IOU: tuple[float, ...] = tuple(round(0.01 * k, 2) for k in range(101))
 """Dense IoU grid of the curves: 0–1, step 0.01."""
@@ -119,6 +120,8 @@ class EvaluationResult:
         pose_ap: (C+1, n_deg, n_shift) likewise.
         ties: Tie sensitivity report, when scores tie.
         curves: Dense-grid curves, when asked for.
+        visibility: APs per visible-fraction bin (:mod:`gce.metrics.visibility`), when asked
+            for (it says why when the results carry no visibility).
     """
 
     protocol: Protocol
@@ -131,6 +134,7 @@ class EvaluationResult:
     pose_ap: np.ndarray
     ties: TieReport | None = None
     curves: Curves | None = None
+    visibility: VisibilityBreakdown | None = None
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -177,8 +181,42 @@ class EvaluationResult:
             }
         return out
 
+    def binned_metrics(self, headline: bool = False) -> list[dict[str, Any]] | None:
+        """Per visibility bin: ``{"bin", "num_gt", "metrics": {name: {"mean", "per_class"}}}``.
+
+        None when no breakdown was asked for or the results carry no visibility.
+        """
+        vis = self.visibility
+        if vis is None or vis.absent is not None:
+            return None
+        out = []
+        for b, label in enumerate(vis.labels):
+            binned = dataclasses.replace(
+                self, iou_ap=vis.iou_ap[b], pose_ap=vis.pose_ap[b], visibility=None
+            )
+            out.append(
+                {
+                    "bin": label,
+                    "num_gt": int(vis.num_gt[b].sum()),
+                    "num_gt_per_class": {
+                        c: int(n) for c, n in zip(self.classes, vis.num_gt[b], strict=True)
+                    },
+                    "metrics": binned.metrics(headline),
+                }
+            )
+        return out
+
     def to_json(self) -> dict[str, Any]:
         """The ``metrics.json`` document (NaN becomes None, written as ``null``)."""
+        document = self._json()
+        if self.visibility is not None:
+            by = self.visibility.to_json()
+            if self.visibility.absent is None:
+                by["metrics"] = self.binned_metrics()
+            document["by_visibility"] = _nan_to_none(by)
+        return document
+
+    def _json(self) -> dict[str, Any]:
         return _nan_to_none(
             {
                 "protocol": self.protocol.name,
@@ -277,6 +315,7 @@ def evaluate_results(
     curves: bool = False,
     check_ties: bool = True,
     blocks: Sequence[matching.Block] | None = None,
+    visibility_bins: Sequence[float] | None = None,
 ) -> EvaluationResult:
     """Score per-image results with a protocol and one IoU variant.
 
@@ -295,6 +334,8 @@ def evaluate_results(
             :class:`TieReport` (and emit an :class:`EvaluationWarning`).
         blocks: Pre-computed blocks (from :func:`gce.metrics.matching.build_blocks` with this
             variant), to share the pair geometry between variants.
+        visibility_bins: Bin edges of a breakdown by the GT's visible fraction (e.g.
+            ``(0, 0.3, 0.6, 1)``, :mod:`gce.metrics.visibility`); None: no breakdown.
 
     Returns:
         The :class:`EvaluationResult`.
@@ -316,6 +357,7 @@ def evaluate_results(
     degree_list = (*_grid(degrees, protocol.degrees, "degree"), 360.0)
     shift_list = (*_grid(shifts_cm, protocol.shifts_cm, "shift"), 100.0)
     iou_list = _grid(iou_thresholds, protocol.iou_thresholds, "IoU")
+    edges = None if visibility_bins is None else check_edges(visibility_bins)
     if blocks is None:
         blocks = matching.build_blocks(checked, protocol, [iou])
     grid = [(d, s) for d in degree_list for s in shift_list]
@@ -347,6 +389,17 @@ def evaluate_results(
             rotation_ap=pose_ap[:, len(grid) : len(grid) + n_rot],
             shifts_cm=CURVE_SHIFTS,
             translation_ap=pose_ap[:, len(grid) + n_rot :],
+        )
+    if edges is not None:
+        taus = list(dict.fromkeys([*iou_list, *curve_taus, IOU_POSE_THRESHOLD]))
+        pairs = list(dict.fromkeys([*grid, *curve_pairs]))
+        result.visibility = breakdown(
+            per_class,
+            checked,
+            edges,
+            [taus.index(t) for t in iou_list],
+            [pairs.index(p) for p in grid],
+            (len(degree_list), len(shift_list)),
         )
     num_tied = _count_tied(per_class)
     if check_ties and num_tied:
@@ -380,6 +433,7 @@ def evaluate_path(
     iou_thresholds: Sequence[float] | None = None,
     curves: bool = False,
     check_ties: bool = True,
+    visibility_bins: Sequence[float] | None = None,
 ) -> list[EvaluationResult]:
     """Score a folder of result pickles (searched recursively, sorted by path) or one file.
 
@@ -393,6 +447,7 @@ def evaluate_path(
         iou_thresholds: See :func:`evaluate_results`.
         curves: See :func:`evaluate_results`.
         check_ties: See :func:`evaluate_results`.
+        visibility_bins: See :func:`evaluate_results`.
 
     Returns:
         One :class:`EvaluationResult` per IoU variant.
@@ -418,6 +473,7 @@ def evaluate_path(
             curves=curves,
             check_ties=check_ties,
             blocks=blocks,
+            visibility_bins=visibility_bins,
         )
         for variant in variants
     ]

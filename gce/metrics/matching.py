@@ -243,7 +243,7 @@ def score_order(scores: np.ndarray, keys: np.ndarray, tie_break: TieBreak) -> np
     return np.lexsort((-keys, negated))
 
 
-def greedy_match(ok: np.ndarray, scan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def greedy_match(ok: np.ndarray, scan: np.ndarray, with_gt: bool = False) -> tuple[np.ndarray, ...]:
     """Greedy matching in prediction order, for T thresholds at once.
 
     Prediction i (in order) takes the first GT ``scan[i, k]`` (in k order) that is still
@@ -252,15 +252,18 @@ def greedy_match(ok: np.ndarray, scan: np.ndarray) -> tuple[np.ndarray, np.ndarr
     Args:
         ok: (T, P, G) bool, acceptability of the k-th scanned GT for prediction i.
         scan: (P, G) GT indices in scan order per prediction.
+        with_gt: Also return which GT each prediction took.
 
     Returns:
-        ``(tp, gt_matched)``: (T, P) and (T, G) bool.
+        ``(tp, gt_matched)``: (T, P) and (T, G) bool; with ``with_gt`` also (T, P) int64, the
+        GT index (column of ``ok``'s GT axis as ``scan`` numbers it) or -1.
     """
     count_t, count_p, count_g = ok.shape
     tp = np.zeros((count_t, count_p), dtype=bool)
     matched = np.zeros((count_t, count_g), dtype=bool)
+    taken = np.full((count_t, count_p), -1, dtype=np.int64)
     if count_g == 0:
-        return tp, matched
+        return (tp, matched, taken) if with_gt else (tp, matched)
     rows = np.arange(count_t)
     for i in range(count_p):
         candidates = ok[:, i, :] & ~matched[:, scan[i]]
@@ -270,7 +273,8 @@ def greedy_match(ok: np.ndarray, scan: np.ndarray) -> tuple[np.ndarray, np.ndarr
         gt = scan[i][candidates.argmax(axis=1)]
         matched[rows[found], gt[found]] = True
         tp[found, i] = True
-    return tp, matched
+        taken[found, i] = gt[found]
+    return (tp, matched, taken) if with_gt else (tp, matched)
 
 
 @dataclasses.dataclass
@@ -286,6 +290,13 @@ class ClassMatches:
         pose_scores: (M,) float64 scores.
         pose_keys: (M,) input-order keys.
         pose_num_gt: Number of IoU-0.1-matched GTs.
+        gt_keys: (num_gt,) ``image * key_stride + gt_index`` of every GT of the class.
+        iou_owner: (T_iou, N) GT key each prediction is charged to: the GT it matched, else
+            the same-class GT of its image it overlaps most (IoU > 0), else -1 (none);
+            used by the visibility breakdown (:mod:`gce.metrics.visibility`).
+        pose_gt_keys: (pose_num_gt,) keys of the IoU-0.1-matched GTs.
+        pose_owner: (T_pose, M) the GT each pose candidate matched, else the GT it matched at
+            IoU 0.1.
     """
 
     iou_tp: np.ndarray
@@ -296,6 +307,19 @@ class ClassMatches:
     pose_scores: np.ndarray
     pose_keys: np.ndarray
     pose_num_gt: int
+    gt_keys: np.ndarray | None = None
+    iou_owner: np.ndarray | None = None
+    pose_gt_keys: np.ndarray | None = None
+    pose_owner: np.ndarray | None = None
+
+
+def _charged_gt(iou: np.ndarray) -> np.ndarray:
+    """Per prediction row, the GT column of largest IoU when it is > 0 (NaN never), else -1."""
+    if iou.shape[1] == 0:
+        return np.full(iou.shape[0], -1, dtype=np.int64)
+    positive = np.where(iou > 0, iou, -1.0)
+    best = np.argmax(positive, axis=1)
+    return np.where(positive[np.arange(len(best)), best] > 0, best, -1).astype(np.int64)
 
 
 def match_blocks(
@@ -330,6 +354,8 @@ def match_blocks(
     for block in blocks:
         c = block.class_id - 1
         part = parts[c]
+        gt_keys = block.image * key_stride + block.gt_index
+        part["gt_keys"].append(gt_keys)
         if block.pred_index.size == 0:  # GTs only: they count as misses
             counts[c, 0] += block.gt_index.size
             continue
@@ -337,7 +363,12 @@ def match_blocks(
         order = score_order(block.scores, keys, tie_break)
         scan = block.iou_scan[variant][order]
         ok = block.iou[variant][order[:, None], scan][None] > taus[:, None, None]
-        iou_tp, gt_matched = greedy_match(ok, scan)
+        iou_tp, gt_matched, taken = greedy_match(ok, scan, with_gt=True)
+        charged = np.where(taken >= 0, taken, _charged_gt(block.iou[variant][order])[None])
+        if gt_keys.size == 0:  # predictions only: charged to no GT
+            part["iou_owner"].append(np.full(charged.shape, -1, dtype=np.int64))
+        else:
+            part["iou_owner"].append(np.where(charged >= 0, gt_keys[np.maximum(charged, 0)], -1))
         kept_pred = iou_tp[pose_index]
         kept_gt = gt_matched[pose_index]
         scores = block.scores[order].astype(np.float64)
@@ -345,6 +376,7 @@ def match_blocks(
         part["scores"].append(scores)
         part["keys"].append(keys[order])
         counts[c] += (block.gt_index.size, int(kept_gt.sum()))
+        part["pose_gt_keys"].append(gt_keys[kept_gt])
         if not kept_pred.any():
             continue
         errors = block.errors[order][kept_pred][:, kept_gt]
@@ -355,7 +387,12 @@ def match_blocks(
         # the reference skips a pair when `error > threshold`, so a NaN error (a singular sR)
         # passed as a hit; `<=` is the same test for every number and never passes NaN
         pose_ok = (rot <= degrees) & (shift <= shifts)
-        pose_tp, _ = greedy_match(pose_ok, pose_scan)
+        pose_tp, _, pose_taken = greedy_match(pose_ok, pose_scan, with_gt=True)
+        pose_gts = gt_keys[kept_gt]
+        prefilter = gt_keys[taken[pose_index][kept_pred]]  # the IoU-0.1 partner
+        part["pose_owner"].append(
+            np.where(pose_taken >= 0, pose_gts[np.maximum(pose_taken, 0)], prefilter[None])
+        )
         part["pose_tp"].append(pose_tp)
         part["pose_scores"].append(scores[kept_pred])
         part["pose_keys"].append(keys[order][kept_pred])
@@ -363,9 +400,9 @@ def match_blocks(
     for c in range(num_classes):
         part = parts[c]
 
-        def cat(name: str, rows: int | None, part: dict = part) -> np.ndarray:
+        def cat(name: str, rows: int | None, part: dict = part, dtype: type = bool) -> np.ndarray:
             if not part[name]:
-                return np.zeros((rows, 0), dtype=bool) if rows is not None else np.zeros(0)
+                return np.zeros((rows, 0), dtype=dtype) if rows is not None else np.zeros(0)
             return np.concatenate(part[name], axis=-1)
 
         out.append(
@@ -378,6 +415,10 @@ def match_blocks(
                 pose_scores=cat("pose_scores", None),
                 pose_keys=cat("pose_keys", None).astype(np.int64),
                 pose_num_gt=int(counts[c, 1]),
+                gt_keys=cat("gt_keys", None).astype(np.int64),
+                iou_owner=cat("iou_owner", len(taus), dtype=np.int64),
+                pose_gt_keys=cat("pose_gt_keys", None).astype(np.int64),
+                pose_owner=cat("pose_owner", len(pose_thresholds), dtype=np.int64),
             )
         )
     return out

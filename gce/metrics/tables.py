@@ -61,8 +61,46 @@ def rich_table(result: EvaluationResult) -> Table:
     return table
 
 
+def visibility_note(result: EvaluationResult) -> str:
+    """The line under the visibility table: the binning rule, or why there is no table."""
+    vis = result.visibility
+    if vis is not None and vis.absent is not None:
+        return f"visibility breakdown: {vis.absent}"
+    return (
+        "by GT visible fraction (COCO area-range rule: GT outside a bin and the predictions "
+        "matched to them are ignored; an unmatched prediction counts in the bin of the "
+        "same-class GT it overlaps most, or in every bin when it overlaps none); mean over "
+        "classes with GT in the bin"
+    )
+
+
+def _binned_rows(result: EvaluationResult) -> tuple[list[str], list[tuple[str, int, list[float]]]]:
+    names = result.metric_names(headline=True)
+    rows = []
+    for entry in result.binned_metrics(headline=True) or []:
+        values = [entry["metrics"][n]["mean"] for n in names]
+        rows.append((entry["bin"], entry["num_gt"], values))
+    return names, rows
+
+
+def rich_visibility_table(result: EvaluationResult) -> Table | None:
+    """The terminal table of the visibility breakdown (mean over classes per bin), if any."""
+    if result.visibility is None or result.visibility.absent is not None:
+        return None
+    names, rows = _binned_rows(result)
+    table = Table(title=f"{header(result)} | by GT visible fraction", title_justify="left")
+    table.add_column("visible", style="bold")
+    table.add_column("GT", justify="right")
+    for name in names:
+        table.add_column(name, justify="right")
+    for label, count, values in rows:
+        table.add_row(label, str(count), *[_fmt(v) for v in values])
+    table.caption = visibility_note(result)
+    return table
+
+
 def to_markdown(result: EvaluationResult) -> str:
-    """The table as Markdown, with the header line above it."""
+    """The table as Markdown, with the header line above it (and the visibility breakdown)."""
     names, values, labels = _rows(result)
     lines = [f"**{header(result)}**", "", "| class | " + " | ".join(names) + " |"]
     lines.append("|---|" + "---:|" * len(names))
@@ -71,6 +109,14 @@ def to_markdown(result: EvaluationResult) -> str:
         lines.append(f"| {'**mean**' if label == 'mean' else label} | {cells} |")
     if result.ties is not None:
         lines += ["", f"> Tie warning: {result.ties.message()}"]
+    if result.visibility is not None:
+        lines += ["", f"By GT visible fraction: {visibility_note(result)}."]
+        bin_names, rows = _binned_rows(result)
+        if rows:
+            lines += ["", "| visible | GT | " + " | ".join(bin_names) + " |"]
+            lines.append("|---|---:|" + "---:|" * len(bin_names))
+            for label, count, row in rows:
+                lines.append(f"| {label} | {count} | " + " | ".join(_fmt(v) for v in row) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -87,6 +133,38 @@ def to_csv(result: EvaluationResult) -> str:
     return buffer.getvalue()
 
 
+def visibility_csv(result: EvaluationResult) -> str | None:
+    """The breakdown as CSV (one row per bin and class, and the mean), or None without one."""
+    binned = result.binned_metrics(headline=True)
+    if binned is None:
+        return None
+    names = result.metric_names(headline=True)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["protocol", "iou", "visible", "class", "num_gt", *names])
+    for entry in binned:
+        counts = entry["num_gt_per_class"]
+        for label in [*result.classes, "mean"]:
+            values = [
+                entry["metrics"][n]["mean"]
+                if label == "mean"
+                else entry["metrics"][n]["per_class"][label]
+                for n in names
+            ]
+            count = entry["num_gt"] if label == "mean" else counts[label]
+            writer.writerow(
+                [
+                    result.protocol.name,
+                    result.iou_variant,
+                    entry["bin"],
+                    label,
+                    count,
+                    *[_fmt(v, 4) for v in values],
+                ]
+            )
+    return buffer.getvalue()
+
+
 def to_json(result: EvaluationResult) -> str:
     """``metrics.json``: thresholds, unrounded AP arrays, metrics in percent; NaN as null."""
     return json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n"
@@ -94,6 +172,8 @@ def to_json(result: EvaluationResult) -> str:
 
 def write_tables(result: EvaluationResult, out_dir: str | Path, suffix: str = "") -> list[Path]:
     """Write ``metrics{suffix}.md``, ``.csv`` and ``.json`` into ``out_dir``.
+
+    With a visibility breakdown also ``metrics_by_visibility{suffix}.csv``.
 
     Args:
         result: The evaluation.
@@ -113,5 +193,10 @@ def write_tables(result: EvaluationResult, out_dir: str | Path, suffix: str = ""
     ):
         path = out_dir / f"metrics{suffix}.{extension}"
         path.write_text(text, encoding="utf-8")
+        paths.append(path)
+    binned = visibility_csv(result)
+    if binned is not None:
+        path = out_dir / f"metrics_by_visibility{suffix}.csv"
+        path.write_text(binned, encoding="utf-8")
         paths.append(path)
     return paths

@@ -163,13 +163,20 @@ class PoseStage(Stage):
         """Test on one device; write result pickles and the tables of every IoU variant.
 
         The tables are computed from the written result files, so ``gce evaluate`` on
-        ``out_dir/results`` prints exactly the same numbers.
+        ``out_dir/results`` prints exactly the same numbers; each is also broken down by the
+        GT's visible fraction (``--by visibility``), or says that the data lacks it.
         """
         from rich.console import Console
 
         from gce.metrics.curves import plot_curves
         from gce.metrics.evaluate import evaluate_path
-        from gce.metrics.tables import rich_table, write_tables
+        from gce.metrics.tables import (
+            rich_table,
+            rich_visibility_table,
+            visibility_note,
+            write_tables,
+        )
+        from gce.metrics.visibility import DEFAULT_BINS
         from gce.tasks.trainer import build_trainer
 
         task.results_dir = out_dir / RESULTS_DIR
@@ -193,13 +200,20 @@ class PoseStage(Stage):
         evaluation = self.loaded.recipe.evaluation
         variant = None if evaluation.iou == "both" else evaluation.iou
         console = Console(stderr=True)
-        for index, result in enumerate(
-            evaluate_path(task.results_dir, evaluation.protocol, iou=variant, curves=True)
-        ):
+        evaluated = evaluate_path(
+            task.results_dir,
+            evaluation.protocol,
+            iou=variant,
+            curves=True,
+            visibility_bins=DEFAULT_BINS,
+        )
+        for index, result in enumerate(evaluated):
             suffix = "" if index == 0 else f"-{result.iou_variant}"
             write_tables(result, out_dir, suffix=suffix)
             plot_curves(result, out_dir, suffix=suffix)
             console.print(rich_table(result))
+            binned = rich_visibility_table(result)
+            console.print(binned if binned is not None else visibility_note(result))
         for caveat in result_caveats(datamodule, task.network):
             console.print(caveat)
         (out_dir / "test_metrics.json").write_text(json.dumps(task.last_test_metrics, indent=2))
