@@ -35,6 +35,7 @@ key                shape / dtype         meaning
 ``image_key``      list[str]             ``scene/frame``
 ``gt_index``       (B,) int64            index in the frame's GT list, -1 for a detection
 ``score``          (B,) float32          detection score (1 for GT used as detection)
+``visib_fract``    (B,) float32          GT visible fraction in [0, 1]; -1 when not given
 ``crop``           (B,4) int64           square crop window ``rmin, rmax, cmin, cmax``
 ``intrinsics``     (B,4) float32         ``fx, fy, cx, cy``
 ``index``          (B,) int64            dataset index of the sample
@@ -304,6 +305,9 @@ def build_sample(
         "image_key": frame.record.key,
         "gt_index": torch.tensor(instance.gt_index, dtype=torch.int64),
         "score": torch.tensor(instance.score, dtype=torch.float32),
+        "visib_fract": torch.tensor(  # -1: the dataset does not give it
+            -1.0 if instance.visib_fract is None else instance.visib_fract, dtype=torch.float32
+        ),
         "crop": torch.tensor([rmin, rmax, cmin, cmax], dtype=torch.int64),
         "intrinsics": torch.tensor([intr.fx, intr.fy, intr.cx, intr.cy], dtype=torch.float32),
     }
