@@ -129,45 +129,66 @@ class MatchTable:
             ``{(bin label, metric): (B,) mean over classes with GT}``; NaN where no class has.
         """
         labels = self.bins()
-        out: dict[tuple[str, str], np.ndarray] = {}
-        for m, name in enumerate(self.metrics):
-            per_class = self.iou if self.kinds[m] == "iou" else self.pose
-            for b, label in enumerate(labels):
-                aps = np.stack(
-                    [_weighted_ap(r, self.rows[m], b - 1, weights) for r in per_class], axis=1
-                )
-                with np.errstate(invalid="ignore"):
-                    counted = ~np.isnan(aps)
-                    total = np.where(counted, aps, 0.0).sum(axis=1)
-                    out[(label, name)] = 100.0 * total / counted.sum(axis=1)
-        return out
+        sums = {(label, m): np.zeros(weights.shape[0]) for label in labels for m in self.metrics}
+        counts = {key: np.zeros(weights.shape[0]) for key in sums}
+        for kind, per_class in (("iou", self.iou), ("pose", self.pose)):
+            chosen = [(m, name) for m, name in enumerate(self.metrics) if self.kinds[m] == kind]
+            if not chosen:
+                continue
+            rows = [self.rows[m] for m, _ in chosen]
+            for ranked in per_class:
+                w = weights[:, ranked.image]  # (B, N), shared by every metric and bin
+                for b, label in enumerate(labels):
+                    aps = _weighted_aps(ranked, rows, b - 1, weights, w)
+                    for (_, name), ap in zip(chosen, aps, strict=True):
+                        counted = ~np.isnan(ap)
+                        sums[(label, name)] += np.where(counted, ap, 0.0)
+                        counts[(label, name)] += counted
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return {key: 100.0 * sums[key] / counts[key] for key in sums}
 
 
-def _weighted_ap(ranked: _Ranked, row: int, bin_index: int, weights: np.ndarray) -> np.ndarray:
-    """(B,) AP of one class, metric row and bin (-1: all) under image weights; NaN: no GT."""
-    if bin_index < 0:
-        gt_in = np.ones(ranked.gt_image.shape, dtype=bool)
-        keep = np.ones(ranked.image.shape, dtype=bool)
-    else:
-        gt_in = ranked.gt_bin == bin_index
-        owner = ranked.owner_bin[row]
-        keep = (owner == bin_index) | (owner < 0)  # -1: charged to no GT, counts everywhere
-    num_gt = weights[:, ranked.gt_image[gt_in]].sum(axis=1).astype(np.float64)
-    out = np.full(weights.shape[0], np.nan)
+def _weighted_aps(
+    ranked: _Ranked, rows: Sequence[int], bin_index: int, weights: np.ndarray, w: np.ndarray
+) -> list[np.ndarray]:
+    """(B,) AP of one class per metric row, in one bin (-1: all), under image weights.
+
+    With image weights an image drawn k times counts k times; its predictions keep their
+    place in the ranking, so the k copies of a prediction are adjacent and the AP equals that
+    of the expanded list. Only TP positions are evaluated: the precision envelope at a TP is
+    the largest precision at a TP at or after it (precision falls at every FP).
+
+    Returns:
+        One (B,) array per row; NaN where the class has no GT in the bin.
+    """
+    gt_in = np.ones(ranked.gt_image.shape, bool) if bin_index < 0 else ranked.gt_bin == bin_index
+    num_gt = weights[:, ranked.gt_image[gt_in]].sum(axis=1)
     has_gt = num_gt > 0
     if not has_gt.any():
-        return out
-    if ranked.image.size == 0:
-        out[has_gt] = 0.0
-        return out
-    counted = weights[:, ranked.image] * keep  # (B, N)
-    hits = np.cumsum(counted * ranked.tp[row], axis=1)
-    seen = np.cumsum(counted, axis=1)
-    precision = np.divide(hits, seen, out=np.zeros(hits.shape), where=seen > 0)
-    envelope = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ap = (counted * ranked.tp[row] * envelope).sum(axis=1) / num_gt
-    out[has_gt] = ap[has_gt]
+        return [np.full(weights.shape[0], np.nan) for _ in rows]
+    seen_cache: dict[bytes, np.ndarray] = {}
+    out = []
+    for row in rows:
+        if bin_index < 0:
+            keep = np.ones(ranked.image.shape, dtype=bool)
+        else:
+            owner = ranked.owner_bin[row]
+            keep = (owner == bin_index) | (owner < 0)  # -1: charged to no GT, every bin
+        hits_at = np.flatnonzero(ranked.tp[row] & keep)
+        ap = np.where(has_gt, 0.0, np.nan)
+        if hits_at.size:
+            key = keep.tobytes()
+            if key not in seen_cache:
+                seen_cache[key] = np.cumsum(w * keep, axis=1)
+            seen = seen_cache[key][:, hits_at]
+            w_hit = w[:, hits_at]
+            hits = np.cumsum(w_hit, axis=1)
+            precision = np.divide(hits, seen, out=np.zeros(hits.shape), where=seen > 0)
+            envelope = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                total = (w_hit * envelope).sum(axis=1) / num_gt
+            ap = np.where(has_gt, total, np.nan)
+        out.append(ap)
     return out
 
 

@@ -97,8 +97,11 @@ def test_stage2_writes_the_regressor_and_reports_it_against_the_prototype(
     report = (stage2_dir / "stage2.md").read_text()
     assert "Stage 2 (partial input)" in report and "Prototype alone" in report
     csv_rows = (stage2_dir / "stage2.csv").read_text().splitlines()
-    assert csv_rows[0] == "category,samples,stage2_e-3,prototype_e-3"
-    assert len(csv_rows) == len(scored) + 2 and csv_rows[-1].startswith("Average")
+    assert csv_rows[0] == "category,samples,stage2_e-3,prototype_e-3,visible"
+    overall = [row for row in csv_rows[1:] if row.endswith(",all")]
+    assert len(overall) == len(scored) + 1 and overall[-1].startswith("Average")
+    # SynthCat labels carry visib_fract: the report breaks the chamfer down by it
+    assert "## By visible fraction" in report and len(csv_rows) > len(overall) + 1
     assert any(p.name == "stage2.md" for p in (shape_run / "runs" / "shape2").rglob("*"))
     # the artifact rebuilds without Lightning state and feeds the shape bank
     artifact = load_stage2_artifact(stage2_dir)
