@@ -246,14 +246,18 @@ def match_table(
         for f in files
     )
     parsed = [parse_metric(m) for m in metrics]
-    taus = list(dict.fromkeys([*(t for k, t in parsed if k == "iou"), IOU_POSE_THRESHOLD]))
-    pairs = list(dict.fromkeys(p for k, p in parsed if k == "pose")) or [(360.0, 100.0)]
-    rows = tuple(taus.index(t) if k == "iou" else pairs.index(t) for k, t in parsed)
+    iou_names = [float(t) for k, t in parsed if k == "iou" and isinstance(t, float)]
+    pose_names = [t for k, t in parsed if k == "pose" and isinstance(t, tuple)]
+    taus: list[float] = list(dict.fromkeys([*iou_names, IOU_POSE_THRESHOLD]))
+    pairs: list[tuple[float, float]] = list(dict.fromkeys(pose_names)) or [(360.0, 100.0)]
+    rows = tuple(taus.index(t) if isinstance(t, float) else pairs.index(t) for _, t in parsed)
     blocks = matching.build_blocks(results, protocol_obj, [iou])
     per_class = matching.match_blocks(
         blocks, len(protocol_obj.classes), iou, taus, pairs, "reference", KEY_STRIDE
     )
-    visib, absent, chosen = None, "no visibility bins asked for", None
+    visib: list[np.ndarray] | None = None
+    absent: str | None = "no visibility bins asked for"
+    chosen: tuple[float, ...] | None = None
     if edges is not None:
         visib, absent = gt_visibility(results)
         chosen = check_edges(edges) if visib is not None else None

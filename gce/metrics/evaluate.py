@@ -189,6 +189,7 @@ class EvaluationResult:
         vis = self.visibility
         if vis is None or vis.absent is not None:
             return None
+        assert vis.iou_ap is not None and vis.pose_ap is not None and vis.num_gt is not None
         out = []
         for b, label in enumerate(vis.labels):
             binned = dataclasses.replace(

@@ -307,10 +307,10 @@ class ClassMatches:
     pose_scores: np.ndarray
     pose_keys: np.ndarray
     pose_num_gt: int
-    gt_keys: np.ndarray | None = None
-    iou_owner: np.ndarray | None = None
-    pose_gt_keys: np.ndarray | None = None
-    pose_owner: np.ndarray | None = None
+    gt_keys: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    iou_owner: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0), np.int64))
+    pose_gt_keys: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    pose_owner: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0), np.int64))
 
 
 def _charged_gt(iou: np.ndarray) -> np.ndarray:

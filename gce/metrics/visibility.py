@@ -164,6 +164,7 @@ class VisibilityBreakdown:
         if self.absent is not None:
             out["absent"] = self.absent
             return out
+        assert self.num_gt is not None and self.iou_ap is not None and self.pose_ap is not None
         out["num_gt"] = self.num_gt.tolist()
         out["ap"] = {"iou": self.iou_ap.tolist(), "pose": self.pose_ap.tolist()}
         return out
