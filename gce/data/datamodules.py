@@ -380,6 +380,7 @@ class SynthCatDataModule(PoseDataModule):
             objects_per_scene=cast(tuple[int, int], tuple(options.objects_per_scene)),
             seed=options.seed,
             workers=options.workers,
+            difficulty=options.difficulty,
             progress=True,
         )
         log(f"SynthCat (synthetic data) at {summary.root}: {summary.frames} frames")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from gce.config.components.difficulty import DifficultyConfig
 from gce.registry import PluginSpec
 
 
@@ -187,6 +188,8 @@ class SynthGenerateConfig:
         objects_per_scene: Range of objects per scene.
         seed: Dataset seed (the same options always give byte-identical files).
         workers: Parallel worker processes.
+        difficulty: Occluders, truncation, transparent depth and noise: a preset (``clean``,
+            ``moderate``, ``hard``) and optional per-field overrides (``docs/synthcat.md``).
     """
 
     scenes: int = 8
@@ -202,6 +205,7 @@ class SynthGenerateConfig:
     objects_per_scene: tuple[int, int] = (4, 6)
     seed: int = 0
     workers: int = 0
+    difficulty: DifficultyConfig = dataclasses.field(default_factory=DifficultyConfig)
 
 
 @dataclasses.dataclass
