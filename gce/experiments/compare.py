@@ -40,6 +40,7 @@ RECORD = "artifact.json"
 METRICS = "metrics.json"
 SWEEP_FILE = "sweep.json"
 MEAN = "mean"
+_BUILTIN = "(built-in)"
 DEFAULT_METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
 """The headline columns (paper Table 1), those present in the runs."""
 
@@ -59,6 +60,8 @@ class RunMetrics:
         iou: IoU variant.
         classes: Category names in table order.
         metrics: ``{metric: {"mean": pct, "per_class": {class: pct}}}`` (NaN where null).
+        plugins: ``group/name distribution version`` of every component the run used (from
+            its ``artifact.json``; empty for artifacts written before plugins were recorded).
     """
 
     path: Path
@@ -71,11 +74,18 @@ class RunMetrics:
     iou: str
     classes: tuple[str, ...]
     metrics: dict[str, dict[str, Any]]
+    plugins: tuple[str, ...] = ()
 
     def group_key(self) -> tuple[str, tuple[tuple[str, str], ...]]:
-        """Recipe and non-seed overrides: runs with equal keys differ only in seed."""
+        """Recipe, non-seed overrides and plugin versions: equal keys differ only in seed.
+
+        A run computed by another version of a third-party plugin is another configuration,
+        never a seed of the same one; it is labelled ``plugin=<component> <distribution>
+        <version>``.
+        """
         kept = tuple((k, v) for k, v in self.overrides.items() if k not in self.seed_keys)
-        return self.recipe, kept
+        plugins = tuple(("plugin", p) for p in self.plugins if not p.endswith(_BUILTIN))
+        return self.recipe, kept + plugins
 
     def value(self, metric: str, category: str) -> float:
         """The metric in percent for one category, or ``mean`` over categories."""
@@ -140,12 +150,26 @@ def read_run(
             iou=str(table["iou"]),
             classes=tuple(table["classes"]),
             metrics=dict(table["metrics"]),
+            plugins=_plugins(record.get("plugins") or []),
         )
     except (KeyError, TypeError, ValueError) as error:
         raise UserError(
             f"{path}: {RECORD} or {METRICS} lacks an expected field ({error}); it was not "
             "written by `gce fit` / `gce evaluate`."
         ) from None
+
+
+def _plugins(records: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """``group/name distribution version`` per recorded component (gce's own marked built-in)."""
+    out = []
+    for record in records:
+        text = f"{record['component']} {record['distribution']} {record['version']}"
+        if record.get("editable_source_sha256"):
+            text += f" src:{str(record['editable_source_sha256'])[:12]}"
+        if record["distribution"] == "gce":
+            text += f" {_BUILTIN}"
+        out.append(text)
+    return tuple(out)
 
 
 def _is_run(path: Path) -> bool:
@@ -427,13 +451,14 @@ def runs_csv(comparison: Comparison) -> str:
     """CSV of the individual runs behind the table (one row per run and category)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["run", "seed", "artifact", "category", *comparison.metrics])
+    writer.writerow(["run", "seed", "artifact", "plugins", "category", *comparison.metrics])
     for group in comparison.groups:
         for run in group.runs:
+            plugins = "; ".join(run.plugins)
             for row in comparison.rows:
                 values = [_number(run.value(m, row)) for m in comparison.metrics]
                 seed = "" if run.seed is None else run.seed
-                writer.writerow([group.label, seed, str(run.path), row, *values])
+                writer.writerow([group.label, seed, str(run.path), plugins, row, *values])
     return buffer.getvalue()
 
 

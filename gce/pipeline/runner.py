@@ -5,7 +5,9 @@ The stages of GCE-Pose (paper §3): ``shape_stage1`` -> ``prototypes`` -> ``shap
 when it runs. For each stage the pipeline
 
 1. computes the artifact hash from the stage's config section, the hashes of the artifacts it
-   consumes and the fingerprint of its data (:mod:`gce.pipeline.store`);
+   consumes, the fingerprint of its data's content (:mod:`gce.pipeline.store`) and the code
+   that computes it: the stage's :attr:`Stage.code_version` and the version of every
+   third-party plugin it uses (:mod:`gce.pipeline.provenance`);
 2. skips the stage, saying so, when that artifact exists (unless ``force``);
 3. otherwise creates the run directory ``<runs>/<recipe>/<stage>/<run-id>/`` holding the
    resolved recipe, seeds the stage with its own seed, and runs it into a temporary artifact
@@ -44,7 +46,14 @@ from gce.errors import RecipeError, UserError
 from gce.pipeline import naming
 from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.manifest import DamagedArtifactError
-from gce.pipeline.store import Artifact, ArtifactStore, artifact_hash, fingerprint_data
+from gce.pipeline.provenance import component_keys, plugin_code, plugin_records
+from gce.pipeline.store import (
+    FINGERPRINT_CACHE,
+    Artifact,
+    ArtifactStore,
+    artifact_hash,
+    fingerprint_data,
+)
 from gce.tasks.interrupt import Interrupted
 
 STAGES: dict[str, str] = {
@@ -94,6 +103,10 @@ class Stage(ABC):
 
     name: ClassVar[str]
     consumes: ClassVar[tuple[str, ...]] = ()
+    code_version: ClassVar[int] = 1
+    """gce's code / format version of this stage: bump it when gce changes what the stage
+    computes (a loss, the sampling, the artifact's format), so stored artifacts of the old code
+    are not reused. It enters the artifact hash (:mod:`gce.pipeline.provenance`)."""
 
     def __init__(self, loaded: LoadedRecipe) -> None:
         self.loaded = loaded
@@ -113,6 +126,17 @@ class Stage(ABC):
     @abstractmethod
     def data_paths(self) -> list[Path]:
         """Return the files or directories whose content the artifact depends on."""
+
+    def components(self) -> list[tuple[str, str]]:
+        """The ``(group, name)`` of every plugin component the stage runs.
+
+        Default: the recipe's dataset node (every stage reads the dataset through it) and every
+        component inside :meth:`config`. A stage that holds a component as a plain node
+        overrides this.
+        """
+        data = self.loaded.recipe.data
+        found = component_keys(data) if data is not None else []
+        return [*found, *(key for key in component_keys(self.config()) if key not in found)]
 
     @abstractmethod
     def run(self, context: StageContext) -> dict[str, Any]:
@@ -201,9 +225,25 @@ class Pipeline:
         if name not in self._hashes:
             stage = self._stage(name)
             inputs = {dep: self.artifact_hash(dep) for dep in stage.consumes}
-            data = fingerprint_data(stage.data_paths(), exclude=(self.runs_root, self.store.root))
-            self._hashes[name] = artifact_hash(name, stage.config(), inputs, data)
+            data = fingerprint_data(
+                stage.data_paths(),
+                cache=self.store.root / FINGERPRINT_CACHE,
+                exclude=[self.runs_root, self.store.root],
+            )
+            self._hashes[name] = artifact_hash(name, stage.config(), inputs, data, self.code(name))
         return self._hashes[name]
+
+    def code(self, name: str) -> dict[str, Any]:
+        """What code computes stage ``name``: gce's stage code version and its plugins."""
+        stage = self._stage(name)
+        return {
+            "gce_stage_version": stage.code_version,
+            "plugins": plugin_code(self.loaded.registry, stage.components()),
+        }
+
+    def plugins(self, name: str) -> list[dict[str, Any]]:
+        """Provenance of every component stage ``name`` runs (for ``artifact.json``)."""
+        return plugin_records(self.loaded.registry, self._stage(name).components())
 
     def stage(self, name: str) -> Stage:
         """The recipe's stage ``name``.
@@ -355,6 +395,8 @@ class Pipeline:
             "run_dir": str(run_dir),
             "inputs": {dep: artifact.hash for dep, artifact in inputs.items()},
             "config": stage.config(),
+            "code_version": stage.code_version,
+            "plugins": self.plugins(name),
         }
         seed = stage.seed()
         _seed_everything(seed)

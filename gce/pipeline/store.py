@@ -3,8 +3,11 @@
 A stage's artifact lives in ``<store>/<stage>/<hash>/`` where the hash covers
 
 - the stage's own config section (canonical JSON of the validated dataclass),
-- the hashes of the artifacts the stage consumes, and
-- a fingerprint of its data (a manifest's hash, or the file list with sizes and mtimes),
+- the hashes of the artifacts the stage consumes,
+- a fingerprint of its data's content (a manifest's bytes, or every file's relative path,
+  size and sha256; never the data's location or file times), and
+- the code that computes it: gce's code version of the stage and the distribution and version
+  of every third-party plugin it uses (:mod:`gce.pipeline.provenance`),
 
 so an artifact is reused by every recipe and sweep point that would compute the same thing,
 and changing a pose option never retrains the shape stages. An artifact is written into a
@@ -38,8 +41,11 @@ from gce.pipeline import manifest as file_manifest
 from gce.pipeline.manifest import DamagedArtifactError
 from gce.tasks.interrupt import deferred
 
-MANIFEST_NAMES = ("manifest.json", "MANIFEST.json")
+MANIFEST_NAMES = ("manifest.json", "MANIFEST.json", "synthcat.json")
 """A data root holding one of these is fingerprinted by the manifest's content alone."""
+
+FINGERPRINT_CACHE = ".fingerprints"
+"""Folder of the store that caches data files' sha256 (by path, size and mtime)."""
 
 RECORD = "artifact.json"
 HASH_LENGTH = 16
@@ -66,19 +72,30 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def fingerprint_data(paths: Sequence[str | Path], exclude: Sequence[str | Path] = ()) -> str:
-    """Fingerprint data roots: a manifest's hash, else relative path + size + mtime of files.
+def fingerprint_data(
+    paths: Sequence[str | Path],
+    cache: str | Path | None = None,
+    exclude: Sequence[str | Path] = (),
+) -> str:
+    """Fingerprint the content of data roots, never their location or file times.
+
+    Each path contributes, in order, either the bytes of its manifest (a directory holding one
+    of :data:`MANIFEST_NAMES`, e.g. SynthCat's ``synthcat.json``: it states what the folder
+    holds), or the relative path, size and sha256 of every file below it (a file: its size and
+    sha256). The same data in another clone, after a copy or a ``touch``, gives the
+    same fingerprint, so a table in a README can be tied to an artifact.
 
     Args:
         paths: Files or directories the stage reads.
-        exclude: Folders left out (the runs folder and the store, when a recipe puts them
-            inside the data root: what gce writes must not change the data's fingerprint).
+        cache: A directory where the files' sha256 are cached by path, size and mtime (the
+            store's ``.fingerprints``), so that only new or changed files are read again.
+        exclude: Directories to skip when they lie below a data root (the runs folder).
 
     Raises:
         DataError: A path does not exist.
     """
     digest = hashlib.sha256()
-    excluded = [Path(folder).resolve() for folder in exclude]
+    skipped = [Path(p).resolve() for p in exclude]
     for raw in paths:
         path = Path(raw)
         if not path.exists():
@@ -86,30 +103,97 @@ def fingerprint_data(paths: Sequence[str | Path], exclude: Sequence[str | Path] 
                 f"data path {path} does not exist. Check the recipe's data root (and run "
                 "`gce data check` on it)."
             )
-        digest.update(str(path.resolve()).encode())
         manifest = next((path / n for n in MANIFEST_NAMES if (path / n).is_file()), None)
         if manifest is not None:
-            digest.update(b"manifest:" + manifest.read_bytes())
+            digest.update(f"manifest:{manifest.name}\0".encode() + manifest.read_bytes() + b"\n")
             continue
-        files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-        skip = [e.relative_to(path.resolve()) for e in excluded if e.is_relative_to(path.resolve())]
-        if Path() in skip:
+        skip = [e for e in skipped if e == path.resolve()]
+        if skip:
             raise DataError(
                 f"data path {path} is also where gce writes its runs or artifacts; set the "
                 "recipe's paths.runs (and paths.artifacts) to a folder outside the data."
             )
-        if skip:
-            files = [
-                f for f in files if not any(f.relative_to(path).is_relative_to(s) for s in skip)
-            ]
-        for file in files:
+        digest.update(b"files:\n")
+        hashes = _FileHashCache(path, cache)
+        for relative, file in _data_files(path, skipped):
             stat = file.stat()
-            relative = file.relative_to(path) if file != path else Path(file.name)
-            digest.update(f"{relative}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+            digest.update(f"{relative}\0{stat.st_size}\0{hashes.sha256(relative, file)}\n".encode())
+        hashes.save()
     return digest.hexdigest()
 
 
-def artifact_hash(stage: str, config: Any, inputs: Mapping[str, str], data: str) -> str:
+def _data_files(path: Path, skipped: Sequence[Path]) -> list[tuple[str, Path]]:
+    """``(relative posix path, file)`` of every file below ``path``, outside ``skipped``."""
+    if path.is_file():
+        return [(".", path)]  # a file's content alone: renaming it changes nothing
+    files = []
+    seen = {path.resolve()}  # symlinked folders are followed once (no cycles)
+    for directory, subdirs, names in os.walk(path, followlinks=True):
+        here = Path(directory)
+        kept = []
+        for name in sorted(subdirs):
+            real = (here / name).resolve()
+            if real not in skipped and real not in seen:
+                seen.add(real)
+                kept.append(name)
+        subdirs[:] = kept
+        for name in names:
+            file = here / name
+            if file.is_file():
+                files.append((file.relative_to(path).as_posix(), file))
+    return sorted(files)
+
+
+class _FileHashCache:
+    """sha256 of a data root's files, kept in ``<cache>/<hash of the root's path>.json``.
+
+    The cache is keyed by location (it is only a cache: the fingerprint itself holds no path)
+    and an entry is reused only while the file's size and mtime are unchanged.
+    """
+
+    def __init__(self, root: Path, cache: str | Path | None) -> None:
+        self.path: Path | None = None
+        self.root = str(root.resolve())
+        self.entries: dict[str, list[Any]] = {}
+        self.changed = False
+        if cache is not None:
+            key = hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:HASH_LENGTH]
+            self.path = Path(cache) / f"{key}.json"
+            with contextlib.suppress(OSError, ValueError):
+                loaded = json.loads(self.path.read_text())
+                if isinstance(loaded, dict) and loaded.get("root") == str(root.resolve()):
+                    self.entries = dict(loaded.get("files", {}))
+
+    def sha256(self, relative: str, file: Path) -> str:
+        stat = file.stat()
+        entry = self.entries.get(relative)
+        if entry is not None and entry[:2] == [stat.st_size, stat.st_mtime_ns]:
+            return str(entry[2])
+        digest = hashlib.sha256()
+        with open(file, "rb") as stream:
+            for chunk in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(chunk)
+        value = digest.hexdigest()
+        self.entries[relative] = [stat.st_size, stat.st_mtime_ns, value]
+        self.changed = True
+        return value
+
+    def save(self) -> None:
+        if self.path is None or not self.changed:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps({"root": self.root, "files": self.entries}))
+        tmp.replace(self.path)
+
+
+def artifact_hash(
+    stage: str,
+    config: Any,
+    inputs: Mapping[str, str],
+    data: str,
+    code: Mapping[str, Any] | None = None,
+) -> str:
     """Return the content hash of a stage's artifact.
 
     Args:
@@ -117,9 +201,17 @@ def artifact_hash(stage: str, config: Any, inputs: Mapping[str, str], data: str)
         config: The stage's own validated config section.
         inputs: Stage name -> hash of every artifact the stage consumes.
         data: Fingerprint of the stage's data (:func:`fingerprint_data`).
+        code: The code that computes it: gce's code version of the stage and the third-party
+            plugins it uses (:func:`gce.pipeline.provenance.plugin_code`).
     """
     payload = canonical_json(
-        {"stage": stage, "config": config, "inputs": dict(inputs), "data": data}
+        {
+            "stage": stage,
+            "config": config,
+            "inputs": dict(inputs),
+            "data": data,
+            "code": dict(code or {}),
+        }
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:HASH_LENGTH]
 

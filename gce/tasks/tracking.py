@@ -5,7 +5,8 @@ variable says otherwise (``WANDB_MODE`` wins, so CI's ``WANDB_MODE=disabled`` al
 The run name is the recipe name with its overrides' short labels (a whole component node shows
 as its ``name``; :func:`gce.pipeline.runner.run_name`), or a sweep point's name; ``group`` is
 the recipe run (or the sweep, via ``GCE_WANDB_GROUP``); ``job_type`` is the stage; the full
-resolved recipe is the config. Offline runs land in ``<run dir>/wandb/`` (docs/experiments.md
+resolved recipe is the config, with ``gce_plugins``: the distribution and version of every
+component the recipe names. Offline runs land in ``<run dir>/wandb/`` (docs/experiments.md
 says how to sync them).
 """
 
@@ -19,7 +20,7 @@ from typing import Any
 
 from lightning.pytorch.loggers import CSVLogger, Logger
 
-from gce.config.recipe import LoadedRecipe
+from gce.config.recipe import LoadedRecipe, plugin_versions
 
 GROUP_ENV = "GCE_WANDB_GROUP"
 
@@ -81,7 +82,10 @@ def make_loggers(loaded: LoadedRecipe, stage: str, run_dir: Path, run_name: str)
             "job_type": stage,
             "save_dir": str(run_dir),
             "mode": wandb_mode(loaded),
-            "config": loaded.data,
+            "config": {
+                **loaded.data,
+                "gce_plugins": plugin_versions(loaded.recipe, loaded.registry),
+            },
             "tags": list(tracking.tags),
         }
         if tracking.entity:

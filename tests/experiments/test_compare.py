@@ -30,6 +30,7 @@ def write_run(
     seed: int = 0,
     iou: str = "legacy",
     stage: str = "pose",
+    plugins: list[dict] | None = None,
 ) -> Path:
     """An artifact dir as the pose stage writes it; every AP is ``value`` (class c: + c)."""
     classes = len(PROTOCOL.classes)
@@ -59,6 +60,7 @@ def write_run(
         "run_dir": f"runs/tiny/{stage}/20260101-000000-{digest[:6]}",
         "config": {"seed": seed},
         "test": {},
+        **({"plugins": plugins} if plugins is not None else {}),
     }
     (path / "artifact.json").write_text(json.dumps(record))
     return path
@@ -128,6 +130,31 @@ def test_cli_writes_markdown_and_csv(
     assert float(mug["10deg5cm_std"]) == pytest.approx(np.std([15, 25], ddof=1), abs=1e-4)
     per_run = list(csv.DictReader((out / "compare_runs.csv").open()))
     assert len(per_run) == 4 * (len(PROTOCOL.classes) + 1)
+
+
+def _points(version: str) -> list[dict]:
+    return [
+        {"component": "gce.fusions/gce_key", "distribution": "gce", "version": "0.1.0"},
+        {"component": "gce.encoders/their_points", "distribution": "their-pts", "version": version},
+    ]
+
+
+def test_runs_of_another_plugin_version_are_not_seeds_of_one_group(tmp_path: Path) -> None:
+    root = tmp_path / "artifacts"
+    write_run(root, "p0", ["seed=0"], 10, plugins=_points("1.0"))
+    write_run(root, "p1", ["seed=1"], 20, seed=1, plugins=_points("1.0"))
+    write_run(root, "q0", ["seed=0"], 40, plugins=_points("2.0"))
+    result = compare(find_runs([root]))
+    assert [len(g.runs) for g in result.groups] == [2, 1]
+    assert result.groups[1].label == "plugin=gce.encoders/their_points their-pts 2.0"
+    out = tmp_path / "table"
+    from gce.experiments.compare import write_comparison
+
+    write_comparison(result, out)
+    per_run = list(csv.DictReader((out / "compare_runs.csv").open()))
+    assert per_run[0]["plugins"] == (
+        "gce.fusions/gce_key gce 0.1.0 (built-in); gce.encoders/their_points their-pts 1.0"
+    )
 
 
 def test_artifact_dirs_passed_one_by_one_and_twice_count_once(store: Path) -> None:

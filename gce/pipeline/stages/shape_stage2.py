@@ -110,6 +110,14 @@ class ShapeStage2Stage(Stage):
             "val": {"split": cfg.val_split, "min_pixels": cfg.min_test_pixels},
         }
 
+    def components(self) -> list[tuple[str, str]]:
+        """The dataset node and the point encoder (held as a plain node in :meth:`config`)."""
+        encoder = self.section.encoder
+        name = encoder["name"] if isinstance(encoder, Mapping) else encoder.name
+        found = super().components()
+        key = ("gce.encoders", str(name))
+        return found if key in found else [*found, key]
+
     def data_paths(self) -> list[Path]:
         """The dataset root."""
         return [Path(self.loaded.recipe.data.config.root)]
