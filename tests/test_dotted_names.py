@@ -64,11 +64,6 @@ def test_pipeline_stage_resolves(stage: str) -> None:
     assert isinstance(resolve(STAGES[stage]), type)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="gce.ssr.shape_bank lacks bank_state / bank_from_state: models whose prior reads the "
-    "shape stages cannot be exported yet",
-)
 def test_export_shape_bank_module_provides_its_functions() -> None:
     module = importlib.import_module(ShapeBankProvider.module)
     assert callable(module.bank_state) and callable(module.bank_from_state)

@@ -1,7 +1,9 @@
 """Every shipped recipe runs end to end at tiny size: ``gce fit RECIPE key=value...`` in-process.
 
 The recipes keep their structure (stages, dataset reader, encoders, prior, fusion, protocol);
-only sizes shrink through command-line overrides, as a user would shrink them:
+only sizes shrink, through the tiny presets composed on the command line as a user would
+(``gce fit recipes/synthcat.yaml recipes/tiny.yaml``; ``tiny_baseline.yaml`` for fusion
+``none``):
 
 - ``housecat.yaml`` / ``agpose_housecat.yaml`` read SynthCat (it is written in the HouseCat6D
   layout) with random DINOv2 ViT-S/14 weights saved in the official checkpoint format;
@@ -28,9 +30,11 @@ import torch
 from gce.cli import main
 from gce.config.recipe import load_recipe
 from helpers.dataset_writers.nocs import write_nocs
-from helpers.tiny_recipes import CPU, GCE_FUSION, TINY
+from helpers.tiny_recipes import CPU
 
 ROOT = Path(__file__).parents[1] / "recipes"
+TINY = [str(ROOT / "tiny.yaml")]  # the tiny preset users extend (GCE fusion widths included)
+TINY_BASELINE = [str(ROOT / "tiny_baseline.yaml")]  # the same without them (fusion 'none')
 GPU_PRESETS = ("gpu", "ddp", "slurm", "torchrun")
 
 
@@ -55,6 +59,7 @@ def test_every_shipped_recipe_is_smoke_run_here() -> None:
     shipped = {p.relative_to(ROOT).as_posix() for p in ROOT.rglob("*.yaml")}
     recipes = {f"{name}.yaml" for name in ("housecat", "agpose_housecat", "real275", "synthcat")}
     presets = {f"trainer/{name}.yaml" for name in ("cpu", *GPU_PRESETS, "ddp_sim")}
+    presets |= {"tiny.yaml", "tiny_baseline.yaml"}
     launchers = {"launcher/slurm.yaml"}  # test_shipped_launcher_preset_loads
     assert shipped == recipes | presets | launchers  # a new recipe needs its smoke test here
 
@@ -92,9 +97,8 @@ def test_housecat_recipes_run_every_stage(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setenv("GCE_DINOV2_WEIGHTS", str(dinov2_weights))
-    overrides = [*CPU, *TINY, f"data.root={synthcat_root}"]
-    if name == "housecat":
-        overrides += GCE_FUSION
+    tiny = TINY if name == "housecat" else TINY_BASELINE
+    overrides = [*CPU, *tiny, f"data.root={synthcat_root}"]
     artifacts = _fit(ROOT / f"{name}.yaml", tmp_path / "runs", overrides)
     expected = (
         ["pose"]
@@ -123,7 +127,6 @@ def test_real275_recipe_runs_every_stage_on_nocs(
     overrides = [
         *CPU,
         *TINY,
-        *GCE_FUSION,
         f"data.root={root}",
         "data.mix=[2, 2]",
         "data.batches_per_epoch=2",
@@ -143,7 +146,7 @@ def test_real275_recipe_runs_every_stage_on_nocs(
         assert result["gt_handle_visibility"].tolist() == expected
 
 
-SYNTHCAT = [*TINY, *GCE_FUSION, "data.generate=null"]
+SYNTHCAT = [*TINY, "data.generate=null"]
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,10 @@
-"""``gce test`` and ``gce validate RECIPE [key=value ...] [--out DIR]``: evaluate a pose stage.
+"""``gce test`` and ``gce validate RECIPE|MODEL [key=value ...] [--out DIR]``: evaluate a pose.
 
-Finds the recipe's pose artifact in the store (train it with ``gce fit`` first), rebuilds the
-network from the recipe, loads its weights and runs the test split (writing standard result
-pickles and the metric tables) or the validation split, on one device.
+With a recipe, finds its pose artifact in the store (train it with ``gce fit`` first), rebuilds
+the network from the recipe and loads its weights. With a model file (``gce export`` or
+``gce import-agpose``), rebuilds the network from the file and reads the dataset of the file's
+recipe, the overrides applied (``data.root=/path/to/housecat6d``). Then it runs the test split
+(writing standard result pickles and the metric tables) or the validation split, on one device.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pathlib import Path
 from typing import cast
 
 from gce.commands.outputs import output_folder
-from gce.config.recipe import load_recipe
+from gce.config.recipe import load_recipe, load_recipe_text
 from gce.console import console as make_console
 from gce.errors import UserError
 from gce.pipeline.runner import Pipeline
@@ -22,7 +24,11 @@ from gce.pipeline.stages.pose import PoseStage
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the verb's arguments."""
-    parser.add_argument("recipe", help="the recipe the pose stage was trained with")
+    parser.add_argument(
+        "recipe",
+        help="the recipe the pose stage was trained with, or a model file written by "
+        "`gce export` / `gce import-agpose` (then e.g. data.root=DIR says where the dataset is)",
+    )
     parser.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     parser.add_argument("--out", help="output folder (default: runs/<recipe>/test/<time>)")
     parser.add_argument(
@@ -30,11 +36,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write into a non-empty --out folder another verb or you filled",
     )
+    parser.add_argument(
+        "--dinov2-weights", help="with a model file: the local DINOv2 weights file it references"
+    )
+
+
+def _is_model_file(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() not in (".yaml", ".yml")
+
+
+def _load_model_file(args: argparse.Namespace):
+    from gce.delivery.predict import load_model
+
+    path = Path(args.recipe)
+    model = load_model(path, dinov2_weights=getattr(args, "dinov2_weights", None))
+    loaded = load_recipe_text(model.info["recipe"], path, args.overrides)
+    if loaded.recipe.data is None:
+        raise UserError(f"{path}: the model's recipe has no data section to test on.")
+    stage = PoseStage(loaded)
+    datamodule = loaded.recipe.data.build(loaded.registry)
+    categories = list(datamodule.reader.categories)
+    if categories != model.categories:
+        raise UserError(
+            f"{path}: the model predicts the classes {model.categories}, the dataset "
+            f"{loaded.recipe.data.config.root} has {categories}; test it on a dataset of its "
+            "own classes (data.name=..., data.root=...)."
+        )
+    return loaded, stage, datamodule, model.network
 
 
 def _load(args: argparse.Namespace):
     import torch
 
+    if _is_model_file(Path(args.recipe)):
+        return _load_model_file(args)
     loaded = load_recipe(args.recipe, args.overrides)
     pipeline = Pipeline(loaded)
     stage = cast(PoseStage, pipeline.stage("pose"))

@@ -5,7 +5,10 @@
 1. **Compose**: the YAML file is loaded; ``extends:`` (a path or a list, relative to the file)
    names base recipes merged first, in order, later keys winning; the file itself wins last.
 2. **Override**: Hydra-style dotted ``key=value`` arguments are merged on top (values parse as
-   YAML: ``pose.epochs=3``, ``trainer.devices=[0,1]``, ``tracking.wandb=true``).
+   YAML: ``pose.epochs=3``, ``trainer.devices=[0,1]``, ``tracking.wandb=true``); an argument
+   that names a YAML file (``recipes/tiny.yaml``) is a preset, composed like ``extends:`` and
+   merged at its place among the overrides: ``gce fit recipes/synthcat.yaml recipes/tiny.yaml
+   pose.epochs=2``.
 3. **Resolve**: ``${...}`` and ``${oc.env:VAR,default}`` interpolations are resolved.
 4. **Validate**, in two phases: (1) the skeleton (:class:`gce.config.recipe_schema.Recipe`) and the
    ``plugins:`` list; (2) each component node against the ``Config`` dataclass of the plugin
@@ -194,7 +197,10 @@ def _display(path: Path) -> str:
 def apply_overrides(
     config: DictConfig, overrides: Sequence[str], origins: dict[str, str]
 ) -> DictConfig:
-    """Apply command-line overrides in order: ``key=value`` merges, ``~key`` deletes.
+    """Apply command-line overrides in order: ``key=value``, ``~key`` and preset files.
+
+    ``key=value`` merges, ``~key`` deletes, and a ``*.yaml`` / ``*.yml`` path merges that preset
+    file (with its own ``extends:``).
 
     A mapping value merges into the node it overrides (other keys stay); delete the node
     first to replace it whole: ``~pose.fusion 'pose.fusion={name: none, feature_dim: 128}'``.
@@ -203,6 +209,11 @@ def apply_overrides(
         RecipeError: An override is malformed or deletes a key that does not exist.
     """
     for item in overrides:
+        if "=" not in item and not item.startswith("~") and item.endswith((".yaml", ".yml")):
+            preset, preset_origins = compose(item)
+            origins.update(preset_origins)
+            config = OmegaConf.merge(config, preset)
+            continue
         if item.startswith("~"):
             key = item[1:]
             parent_key, _, leaf = key.rpartition(".")
@@ -220,7 +231,8 @@ def apply_overrides(
         if not sep or not key or key.startswith(("+", "-")):
             raise RecipeError(
                 f"override '{item}' is not of the form key=value or ~key (e.g. pose.epochs=5, "
-                "tracking.wandb=true, ~pose.fusion)."
+                "tracking.wandb=true, ~pose.fusion), nor a preset file ending in .yaml "
+                "(e.g. recipes/tiny.yaml)."
             )
         try:
             dotlist = OmegaConf.from_dotlist([item])
@@ -375,6 +387,37 @@ def load_recipe(path: str | Path, overrides: Sequence[str] = ()) -> LoadedRecipe
     data.setdefault("name", source.stem)
     recipe, registry = validate(data, origins, str(source))
     return LoadedRecipe(source, list(overrides), data, recipe, registry)
+
+
+def load_recipe_text(
+    text: str, source: str | Path, overrides: Sequence[str] = (), name: str | None = None
+) -> LoadedRecipe:
+    """Override, resolve and validate a recipe held as YAML text (a model file's recipe).
+
+    Args:
+        text: The recipe YAML (already composed: ``extends:`` is not followed).
+        source: Where the text comes from, for messages and the run record.
+        overrides: Dotted ``key=value`` overrides and preset files, as for :func:`load_recipe`.
+        name: The recipe name when the text sets none.
+
+    Raises:
+        RecipeError: The text is not a recipe mapping, or it does not validate.
+    """
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise RecipeError(f"{source}: the stored recipe is not valid YAML: {error}") from error
+    if not isinstance(raw, dict):
+        raise RecipeError(f"{source}: the stored recipe is not a mapping of sections.")
+    raw.pop("extends", None)
+    config = OmegaConf.create(raw)
+    origins: dict[str, str] = {}
+    _record_origins(config, "", str(source), origins)
+    config = apply_overrides(config, overrides, origins)
+    data = resolve(config, str(source))
+    data.setdefault("name", name or Path(source).stem)
+    recipe, registry = validate(data, origins, str(source))
+    return LoadedRecipe(Path(source), list(overrides), data, recipe, registry)
 
 
 def component_specs(value: Any, path: str = "") -> list[tuple[str, ComponentSpec]]:

@@ -1,11 +1,10 @@
 """Import an official AG-Pose checkpoint into gce's ``none``-prior network.
 
 AG-Pose (Leeiieeo/AG-Pose @ 09daeee, ``utils/solver.py``; docs/reference-behaviour.md#checkpoints)
-saves ``model.state_dict()`` after
-every epoch: a bare ``OrderedDict`` of 641 tensors, frozen DINOv2 included
-(``docs/agpose-checkpoint-format.json``). :func:`import_agpose` rebuilds the same function as a
-:class:`gce.models.gce_pose.GCEPoseNet` with prior ``none`` and fusion ``none`` (Table 2 row 0)
-and AG-Pose's switches:
+saves ``model.state_dict()`` after every epoch: a bare ``OrderedDict`` of 641 tensors, frozen
+DINOv2 included (``docs/agpose-checkpoint-format.json``). :func:`import_agpose` rebuilds the same
+function as a :class:`gce.models.gce_pose.GCEPoseNet` with prior ``none`` and fusion ``none``
+(Table 2 row 0) and AG-Pose's switches:
 
 - image encoder ``dinov2_vits14`` with ``prenorm`` observation tokens (``x_prenorm``, CLS
   dropped) and DINOv2's position-table resize (``interpolate_offset`` 0.1);
@@ -41,22 +40,17 @@ As AG-Pose's own loader (gorilla-core ``load_checkpoint``), a ``{"model": ...}``
 for ``momentum=None`` BatchNorm). Anything else that does not match is a
 :class:`gce.errors.UserError` naming the first offending key.
 
-The written file (:func:`save_import`, format ``gce-agpose-import`` version 1) is a plain dict
-that ``torch.load(path, weights_only=True)`` reads::
+The written file (:func:`save_import`) is the model file ``gce export`` writes
+(:mod:`gce.delivery.export`, format ``gce-model``), so ``gce predict``, ``gce.load_model`` and
+``gce test`` read it like any trained gce model. Its recipe (:func:`agpose_recipe`) is the
+pose-only recipe of AG-Pose's config: the ``pose`` section of :func:`agpose_pose_section`
+(component nodes ``{name, **Config}``), the dataset reader and sample options AG-Pose uses
+(1,024 points, 224-pixel crops) and the benchmark's protocol. The image encoder node says
+``allow_random_init: true`` and the ViT weights are embedded in the file: no DINOv2 file is
+read. To score the imported model on a dataset with gce's protocol code::
 
-    {"format": "gce-agpose-import", "version": 1,
-     "dataset": "housecat6d" | "real275", "num_categories": 10 | 6,
-     "source": "<the AG-Pose checkpoint path>",
-     "network_config": {"image_encoder": {...}, "observation_tokens": "prenorm",
-                        "point_encoder": {...}, "prior": {...}, "fusion": {...},
-                        "network": {...}, "loss": {...}},
-     "state_dict": {<gce parameter name>: Tensor, ...}}
-
-``network_config`` is a recipe ``pose`` section (component nodes ``{name, **Config}``, tuples
-written as lists); ``state_dict`` is ``GCEPoseNet.state_dict()`` (the names of the pose stage's
-``network.pt``). :func:`load_import` rebuilds the network from it. The image encoder node says
-``allow_random_init: true`` because the ViT weights travel in ``state_dict``, not in a DINOv2
-file; no DINOv2 file is read.
+    gce import-agpose epoch_150.pt --dataset housecat6d --out agpose.pt
+    gce test agpose.pt data.root=/path/to/housecat6d
 """
 
 from __future__ import annotations
@@ -78,10 +72,11 @@ from gce.models.interfaces import ImageEncoder
 
 __all__ = [
     "AGPOSE_DATASETS",
-    "FORMAT",
-    "VERSION",
+    "LEGACY_FORMAT",
     "ImportReport",
+    "agpose_categories",
     "agpose_pose_section",
+    "agpose_recipe",
     "build_agpose_network",
     "convert_state_dict",
     "import_agpose",
@@ -91,11 +86,8 @@ __all__ = [
     "unwrap_state_dict",
 ]
 
-FORMAT = "gce-agpose-import"
-"""``format`` field of the files :func:`save_import` writes."""
-
-VERSION = 1
-"""``version`` field of the files :func:`save_import` writes."""
+LEGACY_FORMAT = "gce-agpose-import"
+"""``format`` of the files earlier versions of ``gce import-agpose`` wrote (re-import them)."""
 
 AGPOSE_DATASETS: dict[str, int] = {"housecat6d": 10, "real275": 6}
 """Datasets AG-Pose ships configs for and their class counts (``cat_num``): HouseCat6D
@@ -454,10 +446,61 @@ def import_agpose(checkpoint_path: str | Path, dataset: str) -> tuple[nn.Module,
     return network.eval(), section
 
 
+def agpose_recipe(dataset: str, section: Mapping[str, Any]) -> dict[str, Any]:
+    """The pose-only recipe of AG-Pose's config for ``dataset``, with the network ``section``.
+
+    The data node is the reader of the benchmark AG-Pose was trained for, at AG-Pose's sample
+    sizes (1,024 points, 224-pixel crops, gce's defaults); its root is the default one, which
+    ``gce test MODEL data.root=...`` replaces. The protocol is the benchmark's: HouseCat6D
+    with both IoU variants, REAL275 with the legacy IoU of every published number and the
+    shipped Mask R-CNN masks.
+    """
+    _check_dataset(dataset)
+    if dataset == "housecat6d":
+        data = {"name": "housecat6d", "root": "data/housecat6d", "val_split": None}
+        evaluation = {"protocol": "housecat6d", "iou": "both"}
+    else:
+        data = {
+            "name": "nocs",
+            "root": "data/nocs",
+            "source": "camera+real",
+            "test_masks": "segmentation",
+            "val_split": None,
+        }
+        evaluation = {"protocol": "nocs", "iou": "legacy"}
+    return {
+        "name": f"agpose_{dataset}",
+        "description": f"AG-Pose (DINO) imported from its official checkpoint, {dataset}",
+        "stages": ["pose"],
+        "data": data,
+        "evaluation": evaluation,
+        "pose": _plain(dict(section)),
+    }
+
+
+def agpose_categories(dataset: str) -> tuple[list[str], list[int]]:
+    """Class names in id order and the 0-based ids of the y-symmetric classes of ``dataset``."""
+    from gce.categories import (
+        HOUSECAT6D_CATEGORIES,
+        HOUSECAT6D_SYMMETRIC,
+        NOCS_CATEGORIES,
+        NOCS_SYMMETRIC,
+        symmetric_ids,
+    )
+
+    _check_dataset(dataset)
+    names, symmetric = (
+        (HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC)
+        if dataset == "housecat6d"
+        else (NOCS_CATEGORIES, NOCS_SYMMETRIC)
+    )
+    return list(names), sorted(symmetric_ids(names, symmetric))
+
+
 def save_import(
     network: nn.Module, section: Mapping[str, Any], dataset: str, source: str, out: str | Path
 ) -> Path:
-    """Write an imported network as a ``gce-agpose-import`` file (atomically).
+    """Write an imported network as a gce model file (atomically), as ``gce export`` does.
 
     Args:
         network: The network :func:`import_agpose` returned.
@@ -469,55 +512,39 @@ def save_import(
     Returns:
         The written path.
     """
+    from gce.config.recipe import LoadedRecipe, validate
+    from gce.delivery.export import ExportSource, build_export
+
+    data = agpose_recipe(dataset, section)
+    recipe, registry = validate(data, {}, "the AG-Pose import recipe")
+    loaded = LoadedRecipe(Path(source), [], data, recipe, registry)
+    categories, symmetric = agpose_categories(dataset)
+    content = build_export(
+        ExportSource(loaded, network, categories, symmetric, {}, "agpose-checkpoint", Path(source))
+    )
+    content["agpose"] = {"dataset": dataset, "num_categories": AGPOSE_DATASETS[dataset]}
     out = Path(out)
-    payload = {
-        "format": FORMAT,
-        "version": VERSION,
-        "dataset": dataset,
-        "num_categories": AGPOSE_DATASETS[dataset],
-        "source": str(source),
-        "network_config": _plain(dict(section)),
-        "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
-    }
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")
-    torch.save(payload, partial)
+    torch.save(content, partial)
     os.replace(partial, out)
     return out
 
 
 def load_import(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
-    """Rebuild the network from a file :func:`save_import` wrote.
+    """Rebuild the network from a file :func:`save_import` wrote (:func:`gce.load_model`).
 
     Returns:
-        The network in eval mode and the file's fields except ``state_dict``.
+        The network in eval mode and the file's fields except the weights.
 
     Raises:
-        UserError: If the file is not a ``gce-agpose-import`` version 1 file or its state dict
-            does not fit its ``network_config``.
+        UserError: If the file is not a gce model file of a known version.
     """
-    path = Path(path)
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise UserError(f"cannot read {path}: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(payload, Mapping) or payload.get("format") != FORMAT:
-        raise UserError(f"{path} is not a {FORMAT} file (written by `gce import-agpose`)")
-    if payload.get("version") != VERSION:
-        raise UserError(
-            f"{path} is {FORMAT} version {payload.get('version')}; this gce reads version "
-            f"{VERSION}. Re-run `gce import-agpose` on the AG-Pose checkpoint."
-        )
-    network, _ = build_agpose_network(payload["network_config"], int(payload["num_categories"]))
-    result = network.load_state_dict(payload["state_dict"], strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        first = (result.missing_keys or result.unexpected_keys)[0]
-        raise UserError(
-            f"{path}: state_dict does not fit its network_config (first: {first!r}; missing "
-            f"{len(result.missing_keys)}, unexpected {len(result.unexpected_keys)})"
-        )
-    _mark_pretrained(network)
-    return network.eval(), {k: v for k, v in payload.items() if k != "state_dict"}
+    from gce.delivery.predict import load_model
+
+    model = load_model(path)
+    _mark_pretrained(model.network)
+    return model.network.eval(), dict(model.info)
 
 
 # ------------------------------------------------------------------------------ helpers

@@ -1,9 +1,9 @@
 """The self-contained model file: ``gce export`` writes it, ``gce.load_model`` reads it.
 
-See docs/experiments.md.
-
-The file is a ``torch.save`` of plain data, so it loads with ``torch.load(weights_only=True)``
-(tensors, str, int, float, bool, None, lists and dicts only)::
+See docs/experiments.md. ``gce import-agpose`` writes the same file for an official AG-Pose
+checkpoint (:mod:`gce.delivery.agpose_import`), so ``gce predict``, ``gce.load_model`` and
+``gce test`` read both alike. The file is a ``torch.save`` of plain data, so it loads with
+``torch.load(weights_only=True)`` (tensors, str, int, float, bool, None, lists and dicts)::
 
     {
       "format": "gce-model", "version": 1, "gce_version": "0.1.0",
@@ -14,8 +14,9 @@ The file is a ``torch.save`` of plain data, so it loads with ``torch.load(weight
       "network": {name: Tensor},            # GCEPoseNet state dict, see "image_encoder"
       "image_encoder": {"class": str, "embedded": bool,
                         "weights_file": str | None, "weights_sha256": str | None},
-      "extra_state": {name: {key: Tensor}}, # filled by the extra-state providers below
-      "source": {"kind": "artifact" | "checkpoint", "path": str, "hash": str | None},
+      "extra_state": {name: {key: plain data}}, # filled by the extra-state providers below
+      "source": {"kind": "artifact" | "checkpoint" | "agpose-checkpoint", "path": str,
+                 "hash": str | None},
       "test_metrics": {name: float} | None,
     }
 
@@ -103,11 +104,11 @@ class ExtraStateProvider(Protocol):
     for this network (e.g. the shape bank with prior ``none``).
     """
 
-    def collect(self, source: ExportSource) -> dict[str, Tensor] | None:
+    def collect(self, source: ExportSource) -> dict[str, Any] | None:
         """Return the tensors to store for ``source`` (or None: nothing to store)."""
         ...
 
-    def restore(self, network: Any, state: dict[str, Tensor], path: Path) -> None:
+    def restore(self, network: Any, state: dict[str, Any], path: Path) -> None:
         """Put ``state`` (read from the model file ``path``) back into ``network``."""
         ...
 
@@ -119,13 +120,13 @@ def _uses_shape_stages(network: Any) -> bool:
 class ShapeBankProvider:
     """The shape stages' bank (stage-1 models, stage-2 regressors, c_sem) of a shape prior.
 
-    Delegates to two functions the shape-stage code provides in ``gce.ssr.shape_bank``:
+    Delegates to two functions of ``gce.ssr.shape_bank``:
 
-    - ``bank_state(inputs: dict[str, Artifact]) -> dict[str, Tensor]``: everything the bank
-      needs, read from the consumed shape-stage artifacts (tensors, plus plain str / int /
-      float / bool / list / dict values where needed: the file must stay weights-only);
-    - ``bank_from_state(state: dict[str, Tensor], prototype_tokens: str) -> ShapeBank``: the
-      bank again, which is then bound with ``network.prior.bind(bank)``.
+    - ``bank_state(inputs, registry)``: everything the bank needs, read from the consumed
+      shape-stage artifacts as weights-only plain data (tensors, str, int, float, bool, lists,
+      dicts);
+    - ``bank_from_state(state, prototype_tokens)``: the bank again, which is then bound with
+      ``network.prior.bind(bank)``.
 
     Networks whose prior reads no shape stage (``none``) store nothing.
     """
@@ -143,13 +144,14 @@ class ShapeBankProvider:
                 "restored. Update gce, or export a model trained with prior 'none'."
             ) from None
 
-    def collect(self, source: ExportSource) -> dict[str, Tensor] | None:
+    def collect(self, source: ExportSource) -> dict[str, Any] | None:
         """The bank's tensors, or None when the prior reads no shape stage."""
         if not _uses_shape_stages(source.network):
             return None
-        return dict(self._function("bank_state")(source.inputs))
+        registry = getattr(source.loaded, "registry", None)
+        return dict(self._function("bank_state")(source.inputs, registry))
 
-    def restore(self, network: Any, state: dict[str, Tensor], path: Path) -> None:
+    def restore(self, network: Any, state: dict[str, Any], path: Path) -> None:
         """Rebuild the bank and bind it to the network's prior."""
         tokens = getattr(network.fusion, "prototype_tokens", None)
         network.prior.bind(self._function("bank_from_state")(state, tokens))
@@ -471,6 +473,12 @@ def read_export(path: str | Path) -> dict[str, Any]:
             f"{path}: cannot read the model file with torch.load(weights_only=True) ({error}). "
             "Re-export it with `gce export`."
         ) from error
+    if isinstance(content, dict) and content.get("format") == "gce-agpose-import":
+        raise UserError(
+            f"{path}: written by an earlier `gce import-agpose` (format gce-agpose-import). "
+            "Re-run `gce import-agpose CKPT --dataset ... --out MODEL` on the AG-Pose "
+            "checkpoint: it now writes a gce model file."
+        )
     if not isinstance(content, dict) or content.get("format") != FORMAT:
         raise UserError(
             f"{path}: not a gce model file (no 'format: {FORMAT}' inside). `gce export "

@@ -400,7 +400,7 @@ def load_model(
     device: str | torch.device | None = None,
     dinov2_weights: str | Path | None = None,
 ) -> PoseModel:
-    """Load a model file written by ``gce export``.
+    """Load a model file written by ``gce export`` or ``gce import-agpose``.
 
     Args:
         path: The model file.
@@ -434,7 +434,13 @@ def load_model(
             pose, image_encoder=_dinov2_path(pose.image_encoder, encoder, dinov2_weights, path)
         )
     categories = list(content["categories"])
-    network = build_network(pose, len(categories), registry)
+    if encoder["embedded"]:  # the weights are in the file: no DINOv2 file is to be read
+        from gce.delivery.agpose_import import _without_env
+
+        with _without_env("GCE_DINOV2_WEIGHTS"):
+            network = build_network(pose, len(categories), registry)
+    else:
+        network = build_network(pose, len(categories), registry)
     missing, unexpected = network.load_state_dict(content["network"], strict=False)
     if not encoder["embedded"]:
         missing = [k for k in missing if not k.startswith(ENCODER_PREFIX)]

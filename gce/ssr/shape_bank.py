@@ -24,7 +24,10 @@ orientation** (what stage 2 trained on; the pose network passes its un-augmented
 cloud). :meth:`ShapeBank.semantic_reconstruct` is the user-facing API,
 ``(partial points, category) → (points I × 3, semantic features I × C)``; it centres its input.
 
-:func:`load_shape_bank` builds the bank from the pipeline's input artifacts.
+:func:`load_shape_bank` builds the bank from the pipeline's input artifacts;
+:func:`bank_state` turns those artifacts into weights-only plain data (tensors, str, int, float,
+bool, lists, dicts) for the model file of ``gce export`` and :func:`bank_from_state` rebuilds
+the same bank from it, with no artifact store behind it.
 """
 
 from __future__ import annotations
@@ -40,7 +43,17 @@ from gce.errors import DataError, UserError
 from gce.models.shape_regressor import ShapeRegressor
 from gce.ssr.stage1_artifact import Stage1Artifact, load_stage1_artifact
 
-__all__ = ["ShapeBank", "load_semantic_prototypes", "load_shape_bank"]
+__all__ = [
+    "BANK_STATE_VERSION",
+    "ShapeBank",
+    "bank_from_state",
+    "bank_state",
+    "load_semantic_prototypes",
+    "load_shape_bank",
+]
+
+BANK_STATE_VERSION = 1
+"""Version of the plain-data bank :func:`bank_state` writes (inside a ``gce export`` file)."""
 
 
 class ShapeBank(nn.Module):
@@ -294,3 +307,136 @@ def load_shape_bank(
     if token_type is not None and "prototypes" in inputs:
         semantics = load_semantic_prototypes(inputs["prototypes"].path, stage1, token_type)
     return ShapeBank.from_artifacts(stage1, regressor, semantics)
+
+
+def bank_state(inputs: Mapping[str, Any], registry: Any = None) -> dict[str, Any]:
+    """The shape bank of the pipeline's input artifacts as weights-only plain data.
+
+    Everything :func:`load_shape_bank` reads, so that :func:`bank_from_state` rebuilds the
+    same bank: ``{"version": 1, "category_names", "trained", "frame", "prototypes" (K, I, 3),
+    "basis" (K, D, I, 3), "regressor": None | {"encoder": node, "num_categories",
+    "num_basis", "head_hidden", "scale_parametrisation", "shared_encoder",
+    "state": {name: Tensor}}, "semantics": None | (K, I, C), "semantic_token_type":
+    None | str}``. The prototypes stage's c_sem is kept whatever its token type;
+    :func:`bank_from_state` checks it against the fusion's.
+
+    Args:
+        inputs: Artifacts by stage name, as :func:`load_shape_bank` takes them.
+        registry: Plugin registry to rebuild the stage-2 encoder with (checks the artifact).
+
+    Raises:
+        UserError: The stage-1 artifact is missing.
+        DataError: An artifact is malformed or they do not belong together.
+    """
+    import json
+
+    from gce.ssr.prototypes import load_prototypes
+    from gce.ssr.stage2_artifact import load_stage2_artifact
+
+    if "shape_stage1" not in inputs:
+        raise UserError(
+            "the shape bank needs the shape_stage1 artifact; add shape_stage1 to the recipe's "
+            "stages."
+        )
+    stage1 = load_stage1_artifact(inputs["shape_stage1"].path)
+    state: dict[str, Any] = {
+        "version": BANK_STATE_VERSION,
+        "category_names": list(stage1.category_names),
+        "trained": [int(c) for c in stage1.trained_categories()],
+        "frame": str(stage1.frame),
+        "prototypes": stage1.prototypes.detach().float().cpu().clone(),
+        "basis": stage1.basis.detach().float().cpu().clone(),
+        "regressor": None,
+        "semantics": None,
+        "semantic_token_type": None,
+    }
+    if "shape_stage2" in inputs:
+        directory = Path(inputs["shape_stage2"].path)
+        stage2 = load_stage2_artifact(directory, registry)
+        if stage2.category_names != stage1.category_names:
+            raise DataError(
+                f"{directory}: categories {stage2.category_names} differ from the stage-1 "
+                f"artifact's {stage1.category_names}; retrain stage 2."
+            )
+        header = json.loads((directory / "regressor.json").read_text())
+        state["regressor"] = {
+            "encoder": dict(stage2.encoder),
+            "num_categories": int(header["num_categories"]),
+            "num_basis": int(header["num_basis"]),
+            "head_hidden": [int(w) for w in header["head_hidden"]],
+            "scale_parametrisation": str(header["scale_parametrisation"]),
+            "shared_encoder": bool(header["shared_encoder"]),
+            "state": {
+                k: v.detach().cpu().clone() for k, v in stage2.regressor.state_dict().items()
+            },
+        }
+    if "prototypes" in inputs:
+        directory = Path(inputs["prototypes"].path)
+        state["semantics"] = load_semantic_prototypes(directory, stage1).cpu().clone()
+        state["semantic_token_type"] = str(load_prototypes(directory).token_type)
+    return state
+
+
+def bank_from_state(
+    state: Mapping[str, Any], prototype_tokens: str | None, registry: Any = None
+) -> ShapeBank:
+    """Rebuild the bank :func:`bank_state` described.
+
+    Args:
+        state: What :func:`bank_state` returned (read back from a model file).
+        prototype_tokens: The fusion's prototype token type; ``None`` leaves the semantic
+            prototypes out (``semantic_dim`` 0), as :func:`load_shape_bank` does.
+        registry: Plugin registry to rebuild the stage-2 encoder with (default: the
+            process-wide one).
+
+    Raises:
+        UserError: Another bank-state version, or the stage-2 encoder's plugin is missing.
+        DataError: The state is malformed, or its semantic prototypes hold other tokens than
+            the fusion reads.
+    """
+    from gce.ssr.stage2_artifact import build_regressor
+
+    version = state.get("version")
+    if version != BANK_STATE_VERSION:
+        raise UserError(
+            f"the model file's shape bank has version {version!r}; this gce reads version "
+            f"{BANK_STATE_VERSION}. Re-export the model with this gce (`gce export`)."
+        )
+    try:
+        regressor = None
+        entry = state.get("regressor")
+        if entry is not None:
+            regressor = build_regressor(
+                entry["encoder"],
+                int(entry["num_categories"]),
+                int(entry["num_basis"]),
+                entry["head_hidden"],
+                entry["scale_parametrisation"],
+                bool(entry["shared_encoder"]),
+                registry,
+            )
+            regressor.load_state_dict(dict(entry["state"]))
+        semantics = None
+        if prototype_tokens is not None and state.get("semantics") is not None:
+            stored = state.get("semantic_token_type")
+            if stored != prototype_tokens:
+                raise DataError(
+                    f"the model file's semantic prototypes hold {stored!r} tokens but the "
+                    f"fusion reads {prototype_tokens!r} ones; the file does not belong to this "
+                    "network. Re-export it from the pose artifact it was trained as."
+                )
+            semantics = state["semantics"]
+        return ShapeBank(
+            state["prototypes"],
+            state["basis"],
+            regressor,
+            semantics,
+            list(state["category_names"]),
+            [int(c) for c in state["trained"]],
+            str(state["frame"]),
+        )
+    except (KeyError, TypeError, RuntimeError) as error:
+        raise DataError(
+            f"the model file's shape bank is malformed ({type(error).__name__}: {error}); "
+            "re-export the model with `gce export`."
+        ) from error

@@ -79,6 +79,18 @@ def test_bad_override_syntax(base: Path, fake_registry) -> None:
         load_recipe(base, ["pose.epochs"])
 
 
+def test_a_yaml_argument_is_a_preset_merged_in_place(
+    tmp_path: Path, base: Path, fake_registry
+) -> None:
+    preset = write(tmp_path, "presets/short.yaml", "extends: shorter.yaml\npose: {epochs: 2}\n")
+    write(tmp_path, "presets/shorter.yaml", "pose: {epochs: 1, seed: 4}\n")
+    loaded = load_recipe(base, ["pose.epochs=9", str(preset)])
+    assert (loaded.recipe.pose.epochs, loaded.recipe.pose.seed) == (2, 4)  # preset wins later
+    assert load_recipe(base, [str(preset), "pose.epochs=9"]).recipe.pose.epochs == 9
+    with pytest.raises(RecipeError, match=r"nowhere\.yaml not found"):
+        load_recipe(base, [str(tmp_path / "nowhere.yaml")])
+
+
 def test_unknown_key_names_path_file_and_suggestion(
     tmp_path: Path, base: Path, fake_registry
 ) -> None:

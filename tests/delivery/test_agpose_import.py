@@ -14,14 +14,22 @@ import itertools
 import json
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+import yaml
 from torch import Tensor
 
+import gce
+from gce import safe_pickle
+from gce.categories import HOUSECAT6D_CATEGORIES
+from gce.cli import main
 from gce.commands import import_agpose as verb
+from gce.config.recipe import load_recipe_text
+from gce.data.records import read_depth_mm, read_mask, read_rgb
 from gce.delivery.agpose_import import (
-    FORMAT,
     agpose_pose_section,
     build_agpose_network,
     convert_state_dict,
@@ -361,7 +369,7 @@ def test_wrappers_and_dataparallel_prefix_are_unwrapped() -> None:
         unwrap_state_dict({**state, "epoch": 3}, "f")
 
 
-def test_verb_writes_a_weights_only_file_that_rebuilds_the_network(
+def test_verb_writes_a_weights_only_gce_model_file_that_rebuilds_the_network(
     checkpoint: Path, imported, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     parser = argparse.ArgumentParser()
@@ -371,17 +379,104 @@ def test_verb_writes_a_weights_only_file_that_rebuilds_the_network(
     assert verb.run(parser.parse_args(argv)) == 0
     assert "641 AG-Pose tensors consumed" in capsys.readouterr().out
     payload = torch.load(out, map_location="cpu", weights_only=True)
-    assert payload["format"] == FORMAT and payload["version"] == 1
-    assert payload["dataset"] == "housecat6d" and payload["num_categories"] == 10
-    assert payload["network_config"]["point_encoder"]["exclude_near_origin"] is True
-    assert payload["network_config"]["point_encoder"]["fps_tie_rule"] == "kernel"
+    assert payload["format"] == "gce-model" and payload["version"] == 1  # what gce export writes
+    assert payload["agpose"] == {"dataset": "housecat6d", "num_categories": 10}
+    assert payload["categories"] == list(HOUSECAT6D_CATEGORIES) and payload["symmetric"] == [
+        1,
+        2,
+        7,
+    ]
+    assert payload["protocol"] == "housecat6d" and payload["image_encoder"]["embedded"] is True
+    assert payload["sample"]["num_points"] == 1024 and payload["sample"]["image_size"] == 224
+    assert payload["source"]["kind"] == "agpose-checkpoint"
+    point_encoder = yaml.safe_load(payload["recipe"])["pose"]["point_encoder"]
+    assert point_encoder["exclude_near_origin"] is True
+    assert point_encoder["fps_tie_rule"] == "kernel"
     rebuilt, info = load_import(out)
-    assert info["network_config"] == imported[1]
+    assert yaml.safe_load(info["recipe"])["pose"] == imported[1]
     expected = imported[0].state_dict()
     assert rebuilt.state_dict().keys() == expected.keys()
     assert all(torch.equal(v, expected[k]) for k, v in rebuilt.state_dict().items())
     with pytest.raises(UserError, match="--force"):
         verb.run(parser.parse_args(argv))
+
+
+def test_gce_test_and_predict_run_on_the_imported_model(
+    checkpoint: Path, synthcat_root: Path, tmp_path: Path
+) -> None:
+    """SynthCat is written in the HouseCat6D layout: the imported model's own reader reads it."""
+    model_file = tmp_path / "agpose.pt"
+    argv = ["import-agpose", str(checkpoint), "--dataset", "housecat6d", "--out", str(model_file)]
+    assert main(argv) == 0
+    out = tmp_path / "test"
+    assert main(["test", str(model_file), f"data.root={synthcat_root}", "--out", str(out)]) == 0
+    table = json.loads((out / "metrics.json").read_text())
+    assert table["protocol"] == "housecat6d" and "5deg2cm" in table["metrics"]
+    results = sorted((out / "results").rglob("*.pkl"))
+    assert results and all(p.parent.name.startswith("test_scene") for p in results)
+
+    # gce.load_model / gce predict compute the poses the test wrote (same point draws)
+    model = gce.load_model(model_file)
+    loaded = load_recipe_text(model.info["recipe"], model_file, [f"data.root={synthcat_root}"])
+    datamodule = loaded.recipe.data.build(loaded.registry)
+    datamodule.setup("test")
+    dataset = datamodule.datasets["test"]
+    record = dataset.frames[0]
+    items = [(j, i) for j, (frame, i) in enumerate(dataset.items) if frame == 0]
+    dataset.reader.load_labels(record)
+    masks = [read_mask(record.mask_path) == record.instances[i].mask_value for _, i in items]
+    names = [model.categories[record.instances[i].category] for _, i in items]
+    predictions = model.predict(
+        read_rgb(record.rgb_path),
+        read_depth_mm(record.depth_path),
+        record.intrinsics.matrix(),
+        masks,
+        names,
+        generators=[np.random.default_rng([0, 0, j]) for j, _ in items],
+    )
+    result = safe_pickle.load(out / "results" / f"{record.key}.pkl")
+    assert len(result["pred_RTs"]) == len(predictions) > 0
+    for k, prediction in enumerate(predictions):
+        translation = result["pred_RTs"][k][:3, 3]
+        np.testing.assert_allclose(prediction["t"], translation, atol=1e-5)
+    cv2.imwrite(str(tmp_path / "mask.png"), masks[0].astype(np.uint8) * 255)
+    predict = [
+        "predict",
+        "--model",
+        str(model_file),
+        "--rgb",
+        str(record.rgb_path),
+        "--depth",
+        str(record.depth_path),
+        "--intrinsics",
+        str(record.rgb_path.parents[1] / "intrinsics.txt"),
+        "--mask",
+        str(tmp_path / "mask.png"),
+        "--category",
+        names[0],
+        "--out",
+        str(tmp_path / "predict"),
+    ]
+    assert main(predict) == 0
+    (obj, *_) = json.loads((tmp_path / "predict" / "poses.json").read_text())["objects"]
+    assert obj["category"] == names[0] and np.isfinite(obj["t"]).all()
+
+
+def test_a_model_of_other_classes_is_refused_by_gce_test(
+    checkpoint: Path, synthcat_root: Path, tmp_path: Path
+) -> None:
+    real = random_state(agpose_state_shapes(6), seed=1)
+    path = tmp_path / "real.pt"
+    torch.save(real, path)
+    model_file = tmp_path / "agpose_real.pt"
+    assert main(["import-agpose", str(path), "--dataset", "real275", "--out", str(model_file)]) == 0
+    argv = ["test", str(model_file), "data.name=housecat6d", f"data.root={synthcat_root}"]
+    with pytest.raises(UserError, match="the model predicts the classes"):
+        from gce.commands import test as test_verb
+
+        parser = argparse.ArgumentParser()
+        test_verb.add_arguments(parser)
+        test_verb.run(parser.parse_args(argv[1:]))
 
 
 def test_verb_rejects_a_missing_checkpoint(tmp_path: Path) -> None:

@@ -159,3 +159,29 @@ def test_semantic_prototypes_of_another_stage1_artifact_are_refused(tmp_path: Pa
     inputs["shape_stage1"] = Artifact("shape_stage1", "z", tmp_path / "other")
     with pytest.raises(DataError, match="other stage-1 prototype points"):
         load_shape_bank(inputs, "key")
+
+
+def test_bank_state_is_weights_only_data_that_rebuilds_the_same_bank(tmp_path: Path) -> None:
+    from gce.ssr.shape_bank import bank_from_state, bank_state
+
+    inputs, _ = _inputs(tmp_path, semantic_dim=4, token_type="key")
+    path = tmp_path / "bank.pt"
+    torch.save(bank_state(inputs), path)
+    state = torch.load(path, weights_only=True)  # plain data only: the model file stays safe
+    rebuilt, original = bank_from_state(state, "key"), load_shape_bank(inputs, "key")
+    category = torch.tensor([0, 1])
+    clouds = partial_clouds(2)
+    assert torch.equal(
+        rebuilt.reconstruct(clouds, category), original.reconstruct(clouds, category)
+    )
+    assert torch.equal(rebuilt.semantic(category), original.semantic(category))
+    assert rebuilt.trained == original.trained and rebuilt.frame == original.frame
+    assert rebuilt.category_names == original.category_names
+    assert bank_from_state(state, None).semantic_dim == 0  # a fusion that reads no semantics
+    with pytest.raises(DataError, match="'key' tokens but the fusion reads 'value'"):
+        bank_from_state(state, "value")
+    with pytest.raises(UserError, match="version 7"):
+        bank_from_state({**state, "version": 7}, "key")
+    geometry_only = bank_state({k: v for k, v in inputs.items() if k != "prototypes"})
+    assert geometry_only["semantics"] is None
+    assert bank_from_state(geometry_only, "key").semantic_dim == 0
