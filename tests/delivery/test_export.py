@@ -196,3 +196,63 @@ def test_dinov2_weights_are_referenced_by_name_and_sha256(trained: Trained, tmp_
     torch.save(build_dinov2("vits14", allow_random_init=True, seed=4).vit.state_dict(), moved)
     with pytest.raises(UserError, match="sha256"):
         load_model(out, dinov2_weights=moved)
+
+
+RECIPES = Path(__file__).parents[2] / "recipes"
+DEMO_VIT = (
+    "pose.image_encoder={name: vit_demo, embed_dim: 24, depth: 1, num_heads: 2, image_size: 56}"
+)
+
+
+@pytest.fixture(scope="module")
+def full_model(tmp_path_factory: pytest.TempPathFactory, synthcat_root: Path) -> tuple[Path, Path]:
+    """The paper's full model (prior ``instance_semantic``, all four stages) at tiny size.
+
+    ``synthcat.yaml`` with the tiny preset and an RGB demo ViT (its part oracle reads SynthCat's
+    part maps, which ``predict`` has not): the pose artifact and its export.
+    """
+    base = tmp_path_factory.mktemp("full_export")
+    argv = [
+        "fit",
+        str(RECIPES / "synthcat.yaml"),
+        str(RECIPES / "tiny.yaml"),
+        f"paths.runs={base / 'runs'}",
+        f"data.root={synthcat_root}",
+        "data.generate=null",
+        "~pose.image_encoder",
+        DEMO_VIT,
+        "pose.prior.semantic_dim=24",
+    ]
+    assert main(argv) == 0
+    (artifact,) = [p for p in (base / "runs/artifacts/pose").iterdir() if p.is_dir()]
+    model = base / "model.pt"
+    assert main(["export", str(artifact), "--out", str(model)]) == 0
+    return artifact, model
+
+
+def test_full_model_exports_its_shape_bank_and_predicts_as_trained(full_model) -> None:
+    from gce.ssr.shape_bank import load_shape_bank
+
+    artifact, path = full_model
+    content = read_export(path)
+    bank = content["extra_state"]["shape_bank"]
+    assert bank["regressor"] is not None and bank["semantic_token_type"] == "key"
+    assert tuple(bank["semantics"].shape)[::2] == (10, 24)  # c_sem (K, I, C)
+    model = load_model(path)
+    source = resolve_source(artifact)
+    reference = source.network
+    tokens = reference.fusion.prototype_tokens
+    reference.prior.bind(load_shape_bank(source.inputs, tokens, source.loaded.registry))
+    reference_model = dataclasses.replace(model, network=reference.eval())
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    depth = np.full((120, 160), 600, np.uint16)
+    mask = np.zeros((120, 160), bool)
+    mask[40:80, 50:100] = True
+    K = np.array([[200.0, 0.0, 80.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
+    samples, _, _ = model.samples(rgb, depth, K, [mask], ["cup"])
+    got, want = model.forward_samples(samples), reference_model.forward_samples(samples)
+    for key in ("rotation", "translation", "size", "keypoints"):
+        torch.testing.assert_close(got[key], want[key], rtol=0, atol=0)
+    (prediction,) = model.predict(rgb, depth, K, [mask], ["cup"])
+    assert prediction["category"] == "cup" and np.isfinite(prediction["R"]).all()
