@@ -138,6 +138,17 @@ class Stage(ABC):
         found = component_keys(data) if data is not None else []
         return [*found, *(key for key in component_keys(self.config()) if key not in found)]
 
+    def preflight(self) -> None:
+        """Check, before any stage of the run trains, what would make this stage fail later.
+
+        Called for every stage that is about to run (its artifact is missing, or ``--force``),
+        before the first one starts. Default: nothing to check.
+
+        Raises:
+            UserError: Naming what to fix.
+        """
+        return None
+
     @abstractmethod
     def run(self, context: StageContext) -> dict[str, Any]:
         """Train or compute; write the artifact into ``context.artifact_dir``.
@@ -340,6 +351,9 @@ class Pipeline:
                     f"--stage {name}: the recipe's stages are {', '.join(self._stages)}."
                 )
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
+        for name in selected:  # fail before stage 1 trains, not after stage 2
+            if force or self.store.get(name, self.artifact_hash(name)) is None:
+                self._stages[name].preflight()
         results = []
         for name in selected:
             results.append(self._run_stage(name, force, resume, wait))

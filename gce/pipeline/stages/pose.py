@@ -125,6 +125,45 @@ class PoseStage(Stage):
         """The dataset root."""
         return [Path(self.loaded.recipe.data.config.root)]
 
+    def preflight(self) -> None:
+        """A prior that reads the shape stages needs a stage-1 model of every category it sees.
+
+        Stage 1 fits the categories of the training instances only; a category that appears
+        in the pose stage's splits without a training instance would stop the pose stage after
+        both shape stages have trained (the shape bank has no model of it).
+
+        Raises:
+            DataError: Naming the categories, the split and a frame where they appear.
+        """
+        from gce.errors import DataError
+
+        if not self.consumes:
+            return
+        data = self.loaded.recipe.data
+        reader = data.build(self.loaded.registry).reader
+        trained = {category for _, category in reader.training_instances()}
+        cfg = data.config
+        splits = ["train", cfg.val_split, cfg.test_split]
+        missing: dict[str, tuple[str, str]] = {}
+        for split in dict.fromkeys(s for s in splits if s):
+            if split not in reader.splits or not reader.frames_exist(split):
+                continue
+            for record in reader.frames(split):
+                reader.load_labels(record)
+                for instance in record.instances or []:
+                    name = reader.categories[instance.category]
+                    if instance.category not in trained and name not in missing:
+                        missing[name] = (split, record.key)
+        if missing:
+            where = "; ".join(f"{n} (in {s}, e.g. {k})" for n, (s, k) in missing.items())
+            raise DataError(
+                f"pose.prior '{self._pose.prior.name}' reads the shape stages, but these "
+                f"categories have no training instance for stage 1 to fit: {where}. Nothing "
+                "was trained. Add training instances of them (SynthCat: list them in "
+                "data.generate.categories with instances_per_category >= 1), leave their "
+                "objects out of the dataset, or use prior 'none'."
+            )
+
     def build(self, inputs: dict[str, Any]) -> tuple[Any, Any]:
         """The DataModule and the network, its prior bound to the shape artifacts."""
         recipe, registry = self.loaded.recipe, self.loaded.registry

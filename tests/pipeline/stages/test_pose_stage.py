@@ -79,3 +79,52 @@ def test_test_table_caveats_name_synthetic_data_and_a_non_pretrained_encoder() -
     assert len(notes) == 2
     assert "SYNTHETIC" in notes[0] and "NOT PRETRAINED" in notes[1]
     assert result_caveats(HouseCat6DDataModule.__new__(HouseCat6DDataModule), paper) == []
+
+
+def test_a_category_without_training_instances_stops_fit_before_stage1_trains(
+    tmp_path: Path,
+    synthcat_root: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The cups of the frames stay, their training CAD models go: no stage-1 model of 'cup'."""
+    from gce.data.housecat6d import HouseCat6D
+
+    every = HouseCat6D.training_instances
+    cup = HouseCat6D.categories.index("cup")
+    monkeypatch.setattr(
+        HouseCat6D,
+        "training_instances",
+        lambda self: [(m, c) for m, c in every(self) if c != cup],
+    )
+    recipes = Path(__file__).parents[3] / "recipes"
+    runs = tmp_path / "runs"
+    argv = [
+        "fit",
+        str(recipes / "synthcat.yaml"),
+        str(recipes / "tiny.yaml"),
+        f"paths.runs={runs}",
+        f"data.root={synthcat_root}",
+        "data.generate=null",
+    ]
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert "no training instance for stage 1 to fit: cup (in train" in error
+    assert "Nothing was trained" in error
+    assert not (runs / "artifacts" / "shape_stage1").exists()
+    # the AG-Pose baseline reads no shape stage: nothing to check, it trains
+    baseline = [
+        "fit",
+        str(recipes / "agpose_housecat.yaml"),
+        str(recipes / "tiny_baseline.yaml"),
+        f"paths.runs={runs}",
+        f"data.root={synthcat_root}",
+        "~pose.image_encoder",
+        "pose.image_encoder={name: vit_demo, embed_dim: 24, depth: 1, num_heads: 2, "
+        "image_size: 56}",
+        "pose.observation_tokens=value",
+        "trainer.accelerator=cpu",
+        "trainer.devices=1",
+        "trainer.strategy=auto",
+    ]
+    assert main(baseline) == 0
