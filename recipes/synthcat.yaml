@@ -20,7 +20,8 @@ data:
     val_heldout_per_category: 1    # instances seen only in val scenes: stage 2 and pose are
                                    # validated on unseen instances without touching test_scene*
     test_scenes: 4                 # held-out instances; 4 scenes of >= 4 objects hold every
-                                   # category's held-out instance (an absent class scores 0)
+                                   # category's held-out instance (an absent class scores 0
+                                   # in the protocol's mean; gce compare skips nan cells)
     width: 320                     # frame size (HouseCat6D: 1096 x 852)
     height: 240
     difficulty:                    # partial observation (docs/synthcat.md): occluders,

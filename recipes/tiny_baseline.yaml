@@ -3,9 +3,11 @@
 #   gce fit recipes/agpose_housecat.yaml recipes/tiny_baseline.yaml data.root=...
 # This file holds the keys every recipe has (fusion 'none' included); recipes/tiny.yaml adds
 # the GCE fusion's widths for the GCE-Pose recipes (housecat, real275, synthcat).
-# With few training instances, some categories may be absent from a split: the protocol's
-# mean over categories then counts an absent class as 0 (as the NOCS reference code does),
-# while `gce compare` leaves a missing cell out of its mean over seeds (docs/experiments.md).
+# With a tiny dataset some categories may be absent from the test split: the protocol's mean
+# over categories then counts an absent class as 0 (nan if it was predicted), as the NOCS
+# reference evaluation does, while `gce compare` leaves a run's nan cell out of its mean over
+# seeds (docs/experiments.md). A category without training instances stops `gce fit` before
+# stage 1 when the prior reads the shape stages.
 trainer:
   enable_progress_bar: false
   log_every_n_steps: 1

@@ -401,6 +401,14 @@ def header(comparison: Comparison) -> str:
     )
 
 
+ABSENT_NOTE = (
+    "A run's nan cell (a class predicted but absent from its test set) is left out of that "
+    "cell's mean over seeds; each run's own mean over categories follows the protocol, where "
+    "an absent class scores 0, as the NOCS reference evaluation does."
+)
+"""The caption under every comparison table: how absent classes enter the two means."""
+
+
 def to_markdown(comparison: Comparison) -> str:
     """Two Markdown tables: mean over categories per group, then every category per group."""
     names = comparison.metrics
@@ -417,6 +425,7 @@ def to_markdown(comparison: Comparison) -> str:
             cells = " | ".join(_cell(*group.stats[(row, m)]) for m in names)
             shown = f"**{row}**" if row == MEAN else row
             lines.append(f"| {group.label} | {shown} | {cells} |")
+    lines += ["", ABSENT_NOTE]
     return "\n".join(lines) + "\n"
 
 
@@ -474,7 +483,9 @@ def rich_tables(comparison: Comparison) -> list[Any]:
     for group in comparison.groups:
         cells = [_cell(*group.stats[(MEAN, m)]) for m in comparison.metrics]
         overview.add_row(group.label, str(len(group.runs)), _seeds(group), *cells)
-    detail = Table(title="per category", title_justify="left")
+    detail = Table(
+        title="per category", title_justify="left", caption=ABSENT_NOTE, caption_justify="left"
+    )
     detail.add_column("run")
     detail.add_column("category")
     for name in comparison.metrics:

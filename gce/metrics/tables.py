@@ -34,6 +34,14 @@ def header(result: EvaluationResult) -> str:
     )
 
 
+ABSENT_NOTE = (
+    "A class with no ground-truth object in the test set scores 0 (nan if it was predicted) "
+    "and enters the mean over classes as such, as the NOCS reference evaluation does; "
+    "`gce compare`, averaging runs over seeds, leaves a run's nan cell out of that mean."
+)
+"""The caption under every protocol table: what an absent class does to the mean."""
+
+
 def _fmt(value: float, digits: int = 1) -> str:
     return "nan" if math.isnan(value) else f"{value:.{digits}f}"
 
@@ -51,7 +59,9 @@ def _rows(result: EvaluationResult) -> tuple[list[str], list[list[float]], list[
 def rich_table(result: EvaluationResult) -> Table:
     """The terminal table: one row per class plus the mean, AP in percent."""
     names, values, labels = _rows(result)
-    table = Table(title=header(result), title_justify="left")
+    table = Table(
+        title=header(result), title_justify="left", caption=ABSENT_NOTE, caption_justify="left"
+    )
     table.add_column("class", style="bold")
     for name in names:
         table.add_column(name, justify="right")
@@ -107,6 +117,7 @@ def to_markdown(result: EvaluationResult) -> str:
     for label, row in zip(labels, values, strict=True):
         cells = " | ".join(_fmt(v) for v in row)
         lines.append(f"| {'**mean**' if label == 'mean' else label} | {cells} |")
+    lines += ["", ABSENT_NOTE]
     if result.ties is not None:
         lines += ["", f"> Tie warning: {result.ties.message()}"]
     if result.visibility is not None:

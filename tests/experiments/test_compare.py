@@ -240,3 +240,19 @@ def test_whole_node_overrides_are_labelled_by_component_name(tmp_path: Path) -> 
     write_run(root, "n3", ["x=a_b"], 40)
     labels = [g.label for g in compare(find_runs([root])).groups]
     assert "x=a b" in labels and "x=a_b" in labels
+
+
+def test_every_table_says_how_absent_classes_enter_its_means(store: Path, tmp_path: Path) -> None:
+    """The protocol's tables count an absent class as 0; compare's skip a run's nan cell."""
+    from rich.console import Console
+
+    from gce.experiments.compare import rich_tables
+
+    protocol_table = (store / "pose" / "a0" / "metrics.md").read_text()
+    assert "scores 0 (nan if it was predicted)" in protocol_table
+    result = compare(find_runs([store]))
+    assert "left out of that cell's mean over seeds" in to_markdown(result)
+    console = Console(record=True, width=300)
+    for table in rich_tables(result):
+        console.print(table)
+    assert "left out of that cell's mean over seeds" in console.export_text()
