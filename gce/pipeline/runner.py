@@ -53,6 +53,7 @@ from gce.pipeline.store import (
     ArtifactStore,
     artifact_hash,
     fingerprint_data,
+    without_locations,
 )
 from gce.tasks.interrupt import Interrupted
 
@@ -236,12 +237,14 @@ class Pipeline:
         if name not in self._hashes:
             stage = self._stage(name)
             inputs = {dep: self.artifact_hash(dep) for dep in stage.consumes}
+            paths = stage.data_paths()
             data = fingerprint_data(
-                stage.data_paths(),
+                paths,
                 cache=self.store.root / FINGERPRINT_CACHE,
                 exclude=[self.runs_root, self.store.root],
             )
-            self._hashes[name] = artifact_hash(name, stage.config(), inputs, data, self.code(name))
+            config = without_locations(stage.config(), paths)  # content only: no data root
+            self._hashes[name] = artifact_hash(name, config, inputs, data, self.code(name))
         return self._hashes[name]
 
     def code(self, name: str) -> dict[str, Any]:

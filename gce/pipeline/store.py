@@ -187,6 +187,30 @@ class _FileHashCache:
         tmp.replace(self.path)
 
 
+DATA_LOCATION = "<data>"
+"""What a config value naming a fingerprinted data path is hashed as (its content is hashed)."""
+
+
+def without_locations(config: Any, paths: Sequence[str | Path]) -> Any:
+    """The plain config with every string that names one of ``paths`` replaced.
+
+    The data root and a weights file enter the hash through :func:`fingerprint_data`, by
+    content; the config's copy of their location must not enter it again.
+    """
+    located = {str(Path(p).resolve()) for p in paths}
+
+    def strip(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: strip(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [strip(v) for v in value]
+        if isinstance(value, str) and value and str(Path(value).resolve()) in located:
+            return DATA_LOCATION
+        return value
+
+    return strip(json.loads(canonical_json(config)))
+
+
 def artifact_hash(
     stage: str,
     config: Any,

@@ -79,3 +79,29 @@ def test_the_runs_folder_inside_the_data_root_is_skipped(tmp_path: Path) -> None
 def test_a_missing_path_names_it(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="does not exist"):
         fingerprint_data([tmp_path / "nowhere"])
+
+
+def test_a_recipe_on_a_copy_of_its_data_resolves_to_the_same_artifacts(
+    tmp_path: Path, synthcat_root: Path
+) -> None:
+    """Every stage of synthcat.yaml: the data root's location enters no hash, its content does."""
+    from gce.config.recipe import load_recipe
+    from gce.pipeline.runner import Pipeline
+
+    recipes = Path(__file__).parents[2] / "recipes"
+
+    def hashes(root: Path, runs: Path) -> dict[str, str]:
+        overrides = [str(recipes / "tiny.yaml"), f"data.root={root}", f"paths.runs={runs}"]
+        loaded = load_recipe(recipes / "synthcat.yaml", [*overrides, "data.generate=null"])
+        pipeline = Pipeline(loaded, log=lambda line: None)
+        return {stage: pipeline.artifact_hash(stage) for stage in loaded.recipe.stages}
+
+    first = hashes(synthcat_root, tmp_path / "runs_a")
+    copy = tmp_path / "elsewhere" / "synthcat"
+    shutil.copytree(synthcat_root, copy)
+    assert hashes(copy, tmp_path / "runs_b") == first
+    (copy / "synthcat.json").unlink()  # no manifest: every file's content is hashed
+    without = hashes(copy, tmp_path / "runs_b")
+    second = tmp_path / "again"
+    shutil.copytree(copy, second)
+    assert hashes(second, tmp_path / "runs_c") == without != first

@@ -122,8 +122,14 @@ class PoseStage(Stage):
         }
 
     def data_paths(self) -> list[Path]:
-        """The dataset root."""
-        return [Path(self.loaded.recipe.data.config.root)]
+        """The dataset root and the image encoder's weights file, if any (by content)."""
+        from gce.pipeline.stages.prototypes import encoder_weights_file
+
+        paths = [Path(self.loaded.recipe.data.config.root)]
+        weights = encoder_weights_file(self._pose.image_encoder, self.loaded.registry)
+        if weights is not None and Path(weights).exists():
+            paths.append(Path(weights))
+        return paths
 
     def preflight(self) -> None:
         """A prior that reads the shape stages needs a stage-1 model of every category it sees.

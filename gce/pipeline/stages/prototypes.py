@@ -24,6 +24,23 @@ DEFAULT_TOKEN_TYPE = "key"
 """The paper's prototype tokens (Table 3, appendix), for a pose fusion that declares none."""
 
 
+def encoder_weights_file(spec: Any, registry: Any) -> str | None:
+    """The weights file an image encoder node reads, or None.
+
+    DINOv2 encoders resolve the recipe path or ``$GCE_DINOV2_WEIGHTS`` (a folder is searched
+    for the variant's file); any other encoder's ``weights`` value is taken as is.
+    """
+    weights = getattr(spec.config, "weights", None)
+    cls = spec.build_class(registry)
+    variant = getattr(cls, "variant", "")
+    if variant:
+        from gce.models.encoders.dinov2 import resolve_weights_path
+
+        path = resolve_weights_path(weights, variant)
+        return None if path is None else str(path.resolve())
+    return None if weights is None else str(weights)
+
+
 class PrototypesStage(Stage):
     """Render, encode and lift the training CAD models into per-category c_sem."""
 
@@ -98,16 +115,7 @@ class PrototypesStage(Stage):
 
     def weights_path(self) -> str | None:
         """The encoder's weights file (DINOv2: the recipe path or ``$GCE_DINOV2_WEIGHTS``)."""
-        spec = self.encoder_spec()
-        weights = getattr(spec.config, "weights", None)
-        cls = spec.build_class(self.loaded.registry)
-        variant = getattr(cls, "variant", "")
-        if variant:
-            from gce.models.encoders.dinov2 import resolve_weights_path
-
-            path = resolve_weights_path(weights, variant)
-            return None if path is None else str(path.resolve())
-        return None if weights is None else str(weights)
+        return encoder_weights_file(self.encoder_spec(), self.loaded.registry)
 
     def config(self) -> Any:
         """The hashed settings, the resolved encoder node, weights and token type, the data."""
