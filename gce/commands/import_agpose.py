@@ -3,9 +3,10 @@
 See docs/reference-behaviour.md#checkpoints.
 
 Converts an official AG-Pose checkpoint (``log/<config>/ckpt/epoch_<N>.pt``) into gce's
-AG-Pose-compatible ``none``-prior network and writes a ``gce-agpose-import`` file (format in
-:mod:`gce.delivery.agpose_import`): the pose section that rebuilds the network plus its state dict,
-readable with ``torch.load(weights_only=True)`` or :func:`gce.delivery.agpose_import.load_import`.
+AG-Pose-compatible ``none``-prior network and writes the model file ``gce export`` writes
+(:mod:`gce.delivery.export`; the recipe and checks in :mod:`gce.delivery.agpose_import`), so
+``gce test model.pt data.root=DIR``, ``gce predict --model model.pt`` and ``gce.load_model``
+read it like any trained gce model.
 """
 
 from __future__ import annotations
@@ -28,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the config it was trained with: housecat6d (10 classes) or real275 "
         "(AG-Pose's CAMERA+REAL config, 6 classes)",
     )
-    parser.add_argument("--out", type=Path, required=True, help="the file to write (model.pt)")
+    parser.add_argument(
+        "--out", type=Path, required=True, help="the gce model file to write (model.pt)"
+    )
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
 

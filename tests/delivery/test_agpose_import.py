@@ -487,3 +487,10 @@ def test_verb_rejects_a_missing_checkpoint(tmp_path: Path) -> None:
     )
     with pytest.raises(UserError, match="does not exist"):
         verb.run(args)
+
+
+def test_a_file_of_the_earlier_import_format_says_how_to_rewrite_it(tmp_path: Path) -> None:
+    old = tmp_path / "old_import.pt"
+    torch.save({"format": "gce-agpose-import", "version": 1, "state_dict": {}}, old)
+    with pytest.raises(UserError, match=r"earlier `gce import-agpose`.*Re-run `gce import-agpose"):
+        gce.load_model(old)
