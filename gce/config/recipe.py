@@ -212,7 +212,7 @@ def apply_overrides(
         if "=" not in item and not item.startswith("~") and item.endswith((".yaml", ".yml")):
             preset, preset_origins = compose(item)
             origins.update(preset_origins)
-            config = OmegaConf.merge(config, preset)
+            config = cast(DictConfig, OmegaConf.merge(config, preset))
             continue
         if item.startswith("~"):
             key = item[1:]
