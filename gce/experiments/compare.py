@@ -317,9 +317,12 @@ def _label(
     for _, overrides in keys:
         for item in overrides:
             counts[item] = counts.get(item, 0) + 1
-    varying = [f"{k}={v}" for k, v in key[1] if counts[(k, v)] < len(keys)]
-    if short:  # a whole component node shows as its name (gce.pipeline.naming)
-        varying = [naming.override_label(item) for item in varying]
+    varying = [
+        # a whole component node shows as its name (gce.pipeline.naming); plugin versions as is
+        naming.override_label(f"{k}={v}") if short and k != "plugin" else f"{k}={v}"
+        for k, v in key[1]
+        if counts[(k, v)] < len(keys)
+    ]
     parts = ([Path(key[0]).stem] if len(recipes) > 1 else []) + varying
     return " ".join(parts) or Path(key[0]).stem or "run"
 
