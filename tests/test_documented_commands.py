@@ -39,6 +39,14 @@ _COMPARE = (
     "needs the sweep folders of the commands above; tests/experiments/test_compare.py runs "
     "gce compare on generated runs"
 )
+_AGPOSE = (
+    "needs an official AG-Pose checkpoint and the dataset; tests/delivery/test_agpose_import.py "
+    "runs import, test and predict on a random checkpoint in the published format"
+)
+_TINY_PRESET = (
+    "tests/test_recipes_smoke.py runs every shipped recipe with the tiny preset on generated "
+    "fixtures"
+)
 PLAN: dict[str, tuple[str, str]] = {
     # README.md
     "gce fit recipes/housecat.yaml pose.epochs=10 pose.fusion.name=gce_value tracking.wandb=true": (
@@ -48,6 +56,33 @@ PLAN: dict[str, tuple[str, str]] = {
     ),
     "gce fit recipes/synthcat.yaml '~pose.prior' 'pose.prior={name: none}' '~pose.fusion' "
     "'pose.fusion={name: none, feature_dim: 128}'": ("tiny", ""),
+    # README.md: the AG-Pose import round trip and the tiny presets
+    "gce import-agpose log/housecat6d/ckpt/epoch_150.pt --dataset housecat6d --out "
+    "agpose_housecat.pt": (
+        "skip",
+        _AGPOSE,
+    ),
+    "gce test agpose_housecat.pt data.root=/data/housecat6d --out results/agpose_housecat": (
+        "skip",
+        _AGPOSE,
+    ),
+    "gce import-agpose log/camera_real/ckpt/epoch_30.pt --dataset real275 --out "
+    "agpose_real275.pt": (
+        "skip",
+        _AGPOSE,
+    ),
+    "gce test agpose_real275.pt data.root=/data/nocs": ("skip", _AGPOSE),
+    "gce predict --model agpose_housecat.pt --rgb rgb.png --depth depth.png --intrinsics "
+    "K.txt --instances instances.png --labels 1:cup,2:bottle --out poses/": (
+        "skip",
+        _AGPOSE,
+    ),
+    "gce fit recipes/synthcat.yaml recipes/tiny.yaml": ("skip", _TINY_PRESET),
+    "gce fit recipes/housecat.yaml recipes/tiny.yaml data.root=/data/housecat6d pose.epochs=2": (
+        "skip",
+        _TINY_PRESET,
+    ),
+    "gce fit recipes/agpose_housecat.yaml recipes/tiny_baseline.yaml": ("skip", _TINY_PRESET),
     # docs/ablation.md
     "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
     "pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,"
