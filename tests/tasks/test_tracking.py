@@ -70,8 +70,9 @@ def test_csv_logger_in_a_run_dir_with_gce_files_does_not_warn(tmp_path: Path) ->
 def test_wandb_config_names_the_plugin_versions(tmp_path: Path, fake_registry) -> None:
     path = tmp_path / "r.yaml"
     path.write_text(
-        "pose:\n  image_encoder: {name: fake_points}\n  point_encoder: {name: fake_points}\n"
-        "  prior: {name: fake_prior}\n  fusion: {name: fake_fusion}\n"
+        "pose:\n  image_encoder: {name: fake_points}\n"
+        "  point_encoder: {name: fake_points, out_dim: 128}\n"
+        "  prior: {name: fake_prior}\n  fusion: {name: fake_fusion, feature_dim: 256}\n"
     )
     loaded = load_recipe(path, ["tracking.wandb=true"])
     config = make_loggers(loaded, "pose", tmp_path / "run", "r")[1]._wandb_init["config"]
