@@ -159,6 +159,22 @@ PLAN: dict[str, tuple[str, str]] = {
         "tiny",
         "",
     ),
+    # docs/evaluation.md, docs/experiments.md, docs/synthcat.md
+    "gce evaluate runs/artifacts/pose/<hash>/results --protocol housecat6d --by visibility "
+    "[--visibility-bins 0,0.3,0.6,1] --out results/by-visibility": (
+        "elsewhere",
+        "tests/metrics/test_metrics_visibility.py",
+    ),
+    'gce compare runs/sweeps/synthcat-1a2b3c4d --ci [--baseline "pose.fusion=gce_key"] '
+    "[--resamples 1000] [--ci-level 0.95] [--ci-seed 0] --out results/fusion": (
+        "elsewhere",
+        "tests/experiments/test_bootstrap.py",
+    ),
+    "gce data synth --out data/synthcat-hard --difficulty hard": (
+        "skip",
+        "generates a demo-size SynthCat (minutes); tests/data/test_synthcat_difficulty.py "
+        "generates every preset at tiny size",
+    ),
 }
 
 
