@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from gce.config.network import NetworkConfig
+from gce.models.encoders.sampling import shared_point_sampling
 from gce.models.gafa import GeometricAwareFeatureAggregator
 from gce.models.heads import NOCSPredictor, PoseSizeEstimator, Reconstructor
 from gce.models.image_features import PointImageFeatures
@@ -134,6 +135,36 @@ class GCEPoseNet(nn.Module):
                 dim=c.feature_dim, hidden=c.pose_hidden, bottleneck=c.pose_bottleneck
             )
         )
+        self.set_activation_checkpointing(c.activation_checkpointing)
+
+    DENSE_BLOCKS = ("IAKD", "GAFA_blocks", "reconstructor", "nocs_predictor", "estimator")
+    """Submodules of matmuls and elementwise work only: what :meth:`compile_dense` compiles."""
+
+    def compile_dense(self, **options: Any) -> None:
+        """``torch.compile`` the dense blocks in place (parameter names unchanged).
+
+        The encoders' point sampling (sequential FPS steps, data-dependent ball queries) is
+        left eager: tracing it would unroll hundreds of steps for no gain.
+
+        Args:
+            **options: Passed to ``torch.compile`` (e.g. ``mode="max-autotune"``).
+        """
+        for name in self.DENSE_BLOCKS:
+            module = getattr(self, name, None) or getattr(self.GAFA, name, None)
+            modules = module if isinstance(module, nn.ModuleList) else [module]
+            for block in modules:
+                if block is not None:
+                    block.compile(**options)
+
+    def set_activation_checkpointing(self, enabled: bool) -> None:
+        """Switch checkpointing on every submodule that offers it (PointNet++ encoders, GAFA).
+
+        The frozen image encoder and the prior run without autograd, so it changes nothing
+        there.
+        """
+        for module in self.modules():
+            if module is not self and hasattr(module, "set_activation_checkpointing"):
+                module.set_activation_checkpointing(enabled)
 
     def image_tokens(self, image: Tensor) -> Tensor:
         """Run the image encoder (without autograd when it has no trainable weights)."""
@@ -178,6 +209,18 @@ class GCEPoseNet(nn.Module):
         Returns:
             Outputs in the input frame; translation is the object centre (``center`` added).
         """
+        with shared_point_sampling():
+            return self._forward(points, center, image, choose, category, observed)
+
+    def _forward(
+        self,
+        points: Tensor,
+        center: Tensor,
+        image: Tensor,
+        choose: Tensor,
+        category: Tensor,
+        observed: Tensor | None,
+    ) -> NetworkOutput:
         offset = center[:, None, :]
         centred = points - offset
         tokens = self.image_tokens(image)

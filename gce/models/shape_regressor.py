@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, cast
 import torch
 from torch import Tensor, nn
 
+from gce.models.encoders.sampling import SamplingPlan
 from gce.models.shape_model import SCALE_PARAMETRISATIONS, scale_from_raw
 
 if TYPE_CHECKING:
@@ -130,10 +131,26 @@ class ShapeRegressor(nn.Module):
             return self.encoders[0](points, None).amax(dim=1)
         width = self.feature_width
         feature = points.new_zeros(points.shape[0], width)
+        plan = self._batch_sampling(points)
         for k in torch.unique(category).tolist():
             rows = (category == k).nonzero(as_tuple=True)[0]
-            feature = feature.index_copy(0, rows, self.encoders[k](points[rows], None).amax(1))
+            if plan is None:
+                encoded = self.encoders[k](points[rows], None)
+            else:
+                encoded = self.encoders[k](points[rows], None, plan=plan.rows(rows))
+            feature = feature.index_copy(0, rows, encoded.amax(1))
         return feature
+
+    def _batch_sampling(self, points: Tensor) -> SamplingPlan | None:
+        """One sampling of the whole batch when every category's encoder samples alike.
+
+        The per-category encoders then take their rows of it instead of running one FPS chain
+        per category (same indices: FPS treats each cloud of a batch independently).
+        """
+        keys = {getattr(encoder, "sampling_key", None) for encoder in self.encoders}
+        if len(keys) != 1 or None in keys:
+            return None
+        return self.encoders[0].sample(points)
 
     def forward(self, points: Tensor, category: Tensor) -> tuple[Tensor, Tensor]:
         """Predict shape codes and scales.

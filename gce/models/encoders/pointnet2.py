@@ -47,6 +47,8 @@ from gce.geometry.pointops import (
     group_points,
     three_nn_interpolate,
 )
+from gce.models.checkpointing import maybe_checkpoint
+from gce.models.encoders.sampling import LevelSamples, SamplingPlan, shared_plan
 from gce.models.interfaces import PointEncoder
 
 
@@ -184,23 +186,37 @@ class _SetAbstractionMSG(nn.Module):
 
     def forward(self, xyz: Tensor, features: Tensor | None) -> tuple[Tensor, Tensor, DistanceTable]:
         """Return centres ``(B, S, 3)``, their features ``(B, S, C_out)`` and the distance table."""
+        samples = self.sample(xyz)
+        new_features = self.features(xyz, samples.new_xyz, features, *samples.neighbours)
+        return samples.new_xyz, new_features, samples.sq_dist
+
+    def sample(self, xyz: Tensor) -> LevelSamples:
+        """FPS centres of ``xyz`` with their distance table and one ball query per radius."""
         fps_idx, sq_dist = farthest_point_sample_with_table(
             xyz,
             self.npoint,
             exclude_near_origin=self.exclude_near_origin,
             tie_rule=self.fps_tie_rule,
         )
-        new_xyz = group_points(xyz, fps_idx)
+        neighbours = tuple(
+            ball_query_from_sq_dist(radius, nsample, sq_dist)
+            for radius, nsample in zip(self.radii, self.nsamples, strict=True)
+        )
+        return LevelSamples(group_points(xyz, fps_idx), sq_dist, neighbours)
+
+    def features(
+        self, xyz: Tensor, new_xyz: Tensor, features: Tensor | None, *neighbours: Tensor
+    ) -> Tensor:
+        """The level's features ``(B, S, C_out)`` at the sampled centres (no sampling here)."""
         outs = []
-        for radius, nsample, mlp in zip(self.radii, self.nsamples, self.mlps, strict=True):
-            idx = ball_query_from_sq_dist(radius, nsample, sq_dist)
+        for mlp, idx in zip(self.mlps, neighbours, strict=True):
             if self.layout == "channels_last":
                 outs.append(
                     self._scale_channels_last(cast(_SharedMLP, mlp), xyz, new_xyz, features, idx)
                 )
             else:
                 outs.append(self._scale_conv2d(cast(_SharedMLP, mlp), xyz, new_xyz, features, idx))
-        return new_xyz, torch.cat(outs, dim=-1), sq_dist
+        return torch.cat(outs, dim=-1)
 
     def _scale_channels_last(
         self, mlp: _SharedMLP, xyz: Tensor, new_xyz: Tensor, features: Tensor | None, idx: Tensor
@@ -281,6 +297,7 @@ class PointNet2MSG(PointEncoder):
         self.in_features = config.in_features
         self.out_dim = config.fp_mlps[0][-1]
         self.min_points = config.npoints[0]
+        self.activation_checkpointing = False
         self.SA_modules = nn.ModuleList()
         channels = [config.in_features]
         for npoint, radii, nsamples, mlps in zip(
@@ -307,33 +324,91 @@ class PointNet2MSG(PointEncoder):
             first = coarse + channels[level]
             self.FP_modules.append(_FeaturePropagation((first, *widths), coarse, config.layout))
 
-    def forward(self, xyz: Tensor, features: Tensor | None = None) -> Tensor:
+    def forward(
+        self, xyz: Tensor, features: Tensor | None = None, plan: SamplingPlan | None = None
+    ) -> Tensor:
         """Per-point features.
 
         Args:
             xyz: ``(B, N, 3)`` points (AG-Pose: centred, metres), ``N >= npoints[0]``.
             features: ``(B, N, in_features)`` or ``None`` when ``in_features == 0``.
+            plan: The cloud's sampling from :meth:`sample` (made here when ``None``).
 
         Returns:
             ``(B, N, out_dim)``.
         """
         self._check_inputs(xyz, features)
-        level_xyz, level_features, tables = [xyz], [features], []
-        for sa in self.SA_modules:
-            new_xyz, new_features, sq_dist = sa(level_xyz[-1], level_features[-1])
-            level_xyz.append(new_xyz)
-            level_features.append(new_features)
-            tables.append(sq_dist)
+        if plan is None:
+            plan = self.sample(xyz)
+        elif plan.key != self.sampling_key or plan.levels[0].sq_dist.values.shape[::2] != (
+            xyz.shape[0],
+            xyz.shape[1],
+        ):
+            raise ValueError(
+                f"the sampling plan was made for {plan.key} on clouds "
+                f"{tuple(plan.levels[0].sq_dist.values.shape[::2])}, not for this encoder's "
+                f"{self.sampling_key} on {tuple(xyz.shape[:2])}"
+            )
+        level_xyz, level_features = [xyz], [features]
+        for sa, samples in zip(self.SA_modules, plan.levels, strict=True):
+            level_features.append(
+                maybe_checkpoint(
+                    self.activation_checkpointing,
+                    sa,
+                    sa.features,
+                    level_xyz[-1],
+                    samples.new_xyz,
+                    level_features[-1],
+                    *samples.neighbours,
+                )
+            )
+            level_xyz.append(samples.new_xyz)
         coarse = level_features[-1]
         for level in reversed(range(len(self.FP_modules))):
-            coarse = self.FP_modules[level](
+            coarse = maybe_checkpoint(
+                self.activation_checkpointing,
+                self.FP_modules[level],
+                self.FP_modules[level],
                 level_xyz[level],
                 level_xyz[level + 1],
                 level_features[level],
                 coarse,
-                tables[level],
+                plan.levels[level].sq_dist,
             )
         return cast(Tensor, coarse)  # the coarsest level always has features
+
+    @property
+    def sampling_key(self) -> tuple[Any, ...]:
+        """What determines the sampling: two encoders with equal keys sample a cloud alike."""
+        c = self.config
+        return (
+            "pointnet2_msg",
+            c.npoints,
+            c.radii,
+            c.nsamples,
+            c.exclude_near_origin,
+            c.fps_tie_rule,
+        )
+
+    def sample(self, xyz: Tensor) -> SamplingPlan:
+        """FPS centres, distance tables and ball queries of every SA level of ``xyz``.
+
+        Inside :func:`shared_point_sampling` a plan is made once per cloud and reused by every
+        encoder with the same :attr:`sampling_key` (the pose network's point encoder and the
+        stage-2 regressor read the same centred cloud in evaluation).
+        """
+        return shared_plan(self.sampling_key, xyz, self._sample)
+
+    def _sample(self, xyz: Tensor) -> SamplingPlan:
+        levels, level_xyz = [], xyz
+        for sa in self.SA_modules:
+            levels.append(sa.sample(level_xyz))
+            level_xyz = levels[-1].new_xyz
+        return SamplingPlan(self.sampling_key, tuple(levels))
+
+    def set_activation_checkpointing(self, enabled: bool) -> None:
+        """Recompute the SA and FP levels' activations in backward (sampling is not redone)."""
+        self.activation_checkpointing = enabled
 
     def _check_inputs(self, xyz: Tensor, features: Tensor | None) -> None:
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
