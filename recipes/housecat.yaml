@@ -44,6 +44,7 @@ pose:                              # the GCE-Pose network (paper §3.3-3.5)
     feature_dim: 256               # C = C1 + C2 (paper)
     image_feature_dim: 128         # C2 (paper)
     num_keypoints: 96              # M keypoints (paper)
+    activation_checkpointing: true # recompute PointNet++ / GAFA in backward: batch 36 in < 8 GB
   loss:
     variant: paper                 # eqs. 2, 3, 16, 17 with lambda = (2, 2, 15, 0.3, 0.3)
     tau1: 0.1                      # object-aware outlier threshold (NOCS units)

@@ -97,6 +97,7 @@ pose:
     reconstructor_hidden: 256
     pose_hidden: 256
     pose_bottleneck: 128
+    activation_checkpointing: false # the demo fits in memory: keep the faster step
   epochs: 200                      # paper: 150. 1,600 steps: the yaw of asymmetric classes is
                                    # learned only after ~1,000 (docs/ablation.md)
   val_every_n_epochs: 25           # validation is a quarter of an epoch's cost here

@@ -34,6 +34,10 @@ class NetworkConfig:
         pose_bottleneck: Pose/size head bottleneck width (256).
         image_projection_order: ``project_first`` (fewest FLOPs) or ``sample_first``
             (AG-Pose's order); equal outputs up to float rounding.
+        activation_checkpointing: Recompute the PointNet++ levels and the GAFA blocks in
+            backward instead of keeping their activations (less memory, more time; same
+            gradients and BatchNorm statistics, sampling indices kept): see
+            :mod:`gce.models.checkpointing`.
     """
 
     feature_dim: int = 256
@@ -53,6 +57,7 @@ class NetworkConfig:
     pose_hidden: int = 512
     pose_bottleneck: int = 256
     image_projection_order: Literal["project_first", "sample_first"] = "project_first"
+    activation_checkpointing: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.image_feature_dim < self.feature_dim:

@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gce.geometry.pointops import group_points, knn
+from gce.models.checkpointing import maybe_checkpoint
 
 __all__ = ["GAFABlock", "GeometricAwareFeatureAggregator"]
 
@@ -50,6 +51,23 @@ def _pe_mlp(d_model: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
     )
+
+
+def _channels_last(layers: nn.Sequential, x: Tensor) -> Tensor:
+    """AG-Pose's ``Conv1d(k=1)`` / ``BatchNorm1d`` / ``ReLU`` stack applied to ``(B, M, C)``.
+
+    The same function as ``layers(x.transpose(1, 2)).transpose(1, 2)`` (the parameters keep
+    AG-Pose's names and shapes), evaluated as matmuls on the last dimension: on a CPU a 1x1
+    ``Conv1d`` runs through the im2col convolution and the two transposes copy the tensor.
+    """
+    for layer in layers:
+        if isinstance(layer, nn.Conv1d):
+            x = F.linear(x, layer.weight[:, :, 0], layer.bias)
+        elif isinstance(layer, nn.BatchNorm1d):
+            x = layer(x.reshape(-1, x.shape[-1])).view(x.shape)
+        else:
+            x = layer(x)
+    return x
 
 
 class GAFABlock(nn.Module):
@@ -90,10 +108,9 @@ class GAFABlock(nn.Module):
         )
 
     def _neighbour_embedding(
-        self, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
+        self, kpt_xyz: Tensor, point_features: Tensor, points: Tensor, idx: Tensor
     ) -> Tensor:
         """``fc_delta_1(concat(knn_feature, fc_delta(kpt - knn_xyz)))``: (B, M, k, d)."""
-        _, idx = knn(kpt_xyz, points, self.k)
         knn_xyz = group_points(points, idx)  # (B, M, k, 3)
         pos_hidden = self.fc_delta[:4](kpt_xyz.unsqueeze(2) - knn_xyz)  # (B, M, k, d)
         first, pos_last = cast(nn.Linear, self.fc_delta_1[0]), cast(nn.Linear, self.fc_delta[4])
@@ -116,7 +133,12 @@ class GAFABlock(nn.Module):
         return lin4(hidden)
 
     def forward(
-        self, kpt_features: Tensor, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
+        self,
+        kpt_features: Tensor,
+        kpt_xyz: Tensor,
+        point_features: Tensor,
+        points: Tensor,
+        neighbour_idx: Tensor | None = None,
     ) -> Tensor:
         """Aggregate local and keypoint-global context.
 
@@ -125,13 +147,19 @@ class GAFABlock(nn.Module):
             kpt_xyz: ``(B, M, 3)`` keypoint positions (already detached by the aggregator).
             point_features: ``(B, N, d)`` per-point features.
             points: ``(B, N, 3)`` observed points, same frame as ``kpt_xyz``.
+            neighbour_idx: ``(B, M, >= k)`` the keypoints' nearest points in ascending order
+                (:func:`gce.geometry.pointops.knn`); computed here when ``None``.
 
         Returns:
             ``(B, M, d)`` updated keypoint features.
         """
+        if neighbour_idx is None:
+            neighbour_idx = knn(kpt_xyz, points, self.k)[1]
         pre = kpt_features
-        query = self.fc_in(kpt_features.transpose(1, 2)).transpose(1, 2)  # (B, M, d)
-        neighbours = self._neighbour_embedding(kpt_xyz, point_features, points)
+        query = _channels_last(self.fc_in, kpt_features)  # (B, M, d)
+        neighbours = self._neighbour_embedding(
+            kpt_xyz, point_features, points, neighbour_idx[..., : self.k]
+        )
         weights = F.cosine_similarity(query.unsqueeze(2), neighbours, dim=-1)
         weights = F.softmax(weights / self.tau, dim=2)  # (B, M, k)
         kpt_features = F.relu(torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2) + pre)
@@ -139,8 +167,8 @@ class GAFABlock(nn.Module):
         pre = kpt_features
         pos = self.fc_delta_abs(kpt_xyz) + self._pair_encoding(kpt_xyz)
         glob = kpt_features.mean(dim=1, keepdim=True).expand_as(kpt_features)
-        fused = self.fuse_mlp(torch.cat((kpt_features, glob, pos), dim=2).transpose(1, 2))
-        kpt_features = F.relu(fused.transpose(1, 2) + pre)
+        fused = _channels_last(self.fuse_mlp, torch.cat((kpt_features, glob, pos), dim=2))
+        kpt_features = F.relu(fused + pre)
         return F.relu(kpt_features + self.out_mlp(kpt_features))
 
 
@@ -173,6 +201,7 @@ class GeometricAwareFeatureAggregator(nn.Module):
         self.GAFA_blocks = nn.ModuleList(
             GAFABlock(k, config.dim, config.tau) for k in config.neighbours
         )
+        self.activation_checkpointing = False
 
     def forward(
         self, kpt_features: Tensor, kpt_xyz: Tensor, point_features: Tensor, points: Tensor
@@ -195,6 +224,22 @@ class GeometricAwareFeatureAggregator(nn.Module):
             )
         if self.config.detach_keypoints:
             kpt_xyz = kpt_xyz.detach()
+        # One kNN at the largest k serves every block: its first k columns are the k nearest
+        # (ascending, ties to the lower index), and it stays outside the checkpointed blocks.
+        neighbour_idx = knn(kpt_xyz, points, max(self.config.neighbours))[1]
         for block in self.GAFA_blocks:
-            kpt_features = block(kpt_features, kpt_xyz, point_features, points)
+            kpt_features = maybe_checkpoint(
+                self.activation_checkpointing,
+                block,
+                block,
+                kpt_features,
+                kpt_xyz,
+                point_features,
+                points,
+                neighbour_idx,
+            )
         return kpt_features
+
+    def set_activation_checkpointing(self, enabled: bool) -> None:
+        """Recompute each block's activations in backward (the kNN is not redone)."""
+        self.activation_checkpointing = enabled
