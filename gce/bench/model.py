@@ -27,7 +27,11 @@ from torch import Tensor
 from gce.categories import HOUSECAT6D_CATEGORIES, NOCS_CATEGORIES
 from gce.errors import UserError
 
-PRESETS: dict[str, str] = {"paper": "housecat.yaml", "demo": "synthcat.yaml"}
+PRESETS: dict[str, str] = {
+    "paper": "housecat.yaml",
+    "demo": "synthcat.yaml",
+    "agpose": "agpose_housecat.yaml",
+}
 """``--config`` names and their recipe files under ``recipes/``."""
 
 
@@ -169,12 +173,14 @@ class BenchModel:
         return BatchAugmenter(config, seed).__call__(batch)
 
 
-def build_bench_model(config: str, device: str = "cpu", seed: int = 0) -> BenchModel:
-    """Build the network of a preset or recipe with random weights on ``device``."""
+def build_bench_model(
+    config: str, device: str = "cpu", seed: int = 0, overrides: tuple[str, ...] = ()
+) -> BenchModel:
+    """Build the network of a preset or recipe (plus ``key=value`` overrides) on ``device``."""
     from gce.models.priors import ShapePrior
     from gce.pipeline.stages.pose import build_network
 
-    loaded = load_bench_recipe(config)
+    loaded = load_bench_recipe(config, tuple(overrides))
     categories = num_categories(loaded)
     torch.manual_seed(seed)
     network = build_network(loaded.recipe.pose, categories, loaded.registry)

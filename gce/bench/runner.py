@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import multiprocessing
+import statistics
 import tempfile
 import time
 import traceback
@@ -25,7 +26,19 @@ INFERENCE_BATCHES = (1, 8)
 TRAIN_BATCHES = (8, 36)
 STAGE2_BATCHES = (1, 8)
 LOADER_WORKERS = (0, 2)
-MEASURES = ("inference", "train_step", "stage2", "datamodule", "evaluate")
+MEASURES = (
+    "inference",
+    "train_step",
+    "memory",
+    "stage2",
+    "datamodule",
+    "evaluate",
+    "context",
+    "bf16",
+    "compile",
+)
+MEMORY_RUNS = 3
+"""Isolated batch-36 training steps of the ``memory`` measure (median and spread reported)."""
 """Measure groups ``--measures`` selects from (``profile`` runs with ``--profile``)."""
 
 
@@ -51,6 +64,8 @@ class BenchOptions:
             :mod:`gce.bench.timing`). The matmul limit is measured on the same clock.
         loader_batches: Timed loader batches per worker setting.
         loader_batch_size: Loader batch size (samples/s hardly depends on it).
+        overrides: ``key=value`` recipe overrides, as ``gce fit`` takes them (e.g.
+            ``pose.network.activation_checkpointing=false`` for a before/after pair).
     """
 
     config: str = "paper"
@@ -66,6 +81,7 @@ class BenchOptions:
     clock: str = "wall"
     loader_batches: int = 6
     loader_batch_size: int = 8
+    overrides: tuple[str, ...] = ()
 
 
 _MODEL_CACHE: dict[tuple[str, str], Any] = {}
@@ -74,10 +90,12 @@ _MODEL_CACHE: dict[tuple[str, str], Any] = {}
 def _model(options: BenchOptions) -> Any:
     from gce.bench.model import build_bench_model
 
-    key = (options.config, options.device)
+    key = (options.config, options.device, options.overrides)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()
-        _MODEL_CACHE[key] = build_bench_model(options.config, options.device)
+        _MODEL_CACHE[key] = build_bench_model(
+            options.config, options.device, overrides=options.overrides
+        )
     return _MODEL_CACHE[key]
 
 
@@ -88,7 +106,16 @@ def run_task(task: str, params: dict[str, Any], options: BenchOptions) -> dict[s
     if options.threads:
         torch.set_num_threads(options.threads)
     limit = float(params.get("limit_gflops", 1.0))
-    needs_model = task in ("model", "inference", "train_step", "stage2", "profile")
+    needs_model = task in (
+        "model",
+        "inference",
+        "train_step",
+        "stage2",
+        "profile",
+        "context",
+        "bf16",
+        "compile",
+    )
     model: Any = _model(options) if needs_model else None
     setup_rss = machine.peak_rss_mb()
     start = time.perf_counter()
@@ -139,13 +166,39 @@ def run_task(task: str, params: dict[str, Any], options: BenchOptions) -> dict[s
         from gce.bench.model import load_bench_recipe
 
         result = measure_datamodule(
-            load_bench_recipe(options.config),
+            load_bench_recipe(options.config, options.overrides),
             params["root"],
             params["workers"],
             params["batches"],
             params["batch_size"],
             profile=options.profile,
             clock=options.clock,
+        )
+    elif task == "context":
+        from gce.bench.model import build_bench_model
+        from gce.bench.variants import baseline_overrides, measure_context_cost
+
+        config, extra = baseline_overrides(
+            options.config, model.loaded.recipe.pose.network.feature_dim
+        )
+        baseline = build_bench_model(config, options.device, overrides=options.overrides + extra)
+        result = measure_context_cost(
+            model, baseline, params["batch"], options.repeat, options.clock, params["with_encoder"]
+        )
+        result["baseline"] = {"recipe": config, "overrides": list(extra)}
+    elif task == "bf16":
+        from gce.bench.variants import measure_bf16
+
+        result = measure_bf16(model, params["batch"], options.repeat, options.clock)
+    elif task == "compile":
+        from gce.bench.variants import measure_compile
+
+        result = measure_compile(
+            model,
+            params["batch"],
+            options.repeat,
+            options.clock,
+            params.get("backend", "inductor"),
         )
     elif task == "evaluate":
         from gce.bench.evaluate import measure_evaluate
@@ -191,6 +244,19 @@ def run_isolated(task: str, params: dict[str, Any], options: BenchOptions) -> di
     return result
 
 
+def summarise_memory(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Median and spread of the isolated batch-36 steps' peak RSS (failed runs left out)."""
+    peaks = sorted(r["peak_rss_mb"] for r in runs if "error" not in r and "peak_rss_mb" in r)
+    if not peaks:
+        return {"runs": 0}
+    return {
+        "runs": len(peaks),
+        "peak_rss_mb": peaks,
+        "median_peak_rss_mb": statistics.median(peaks),
+        "spread_mb": peaks[-1] - peaks[0],
+    }
+
+
 def plan(options: BenchOptions, limit: float, root: str | None) -> list[tuple[str, str, dict]]:
     """The ``(section, task, params)`` list of a run, in order."""
     tasks: list[tuple[str, str, dict]] = [("model", "model", {})]
@@ -202,6 +268,12 @@ def plan(options: BenchOptions, limit: float, root: str | None) -> list[tuple[st
                 tasks.append(("inference", "inference", params))
     if "train_step" in options.measures:
         tasks += [("train_step", "train_step", {**base, "batch": b}) for b in TRAIN_BATCHES]
+    if "memory" in options.measures:
+        runs = 1 if options.quick else MEMORY_RUNS
+        tasks += [
+            ("memory", "train_step", {**base, "batch": TRAIN_BATCHES[-1], "run": i})
+            for i in range(runs)
+        ]
     if options.profile:
         tasks.append(("profile", "profile", {"batch": TRAIN_BATCHES[0]}))
     if "stage2" in options.measures:
@@ -218,6 +290,14 @@ def plan(options: BenchOptions, limit: float, root: str | None) -> list[tuple[st
             tasks.append(("datamodule", "datamodule", params))
     if "evaluate" in options.measures:
         tasks.append(("evaluate", "evaluate", {"images": options.images}))
+    variant_batch = 2 if options.quick else INFERENCE_BATCHES[-1]
+    if "context" in options.measures:
+        for with_encoder in (True, False):
+            params = {"batch": variant_batch, "with_encoder": with_encoder}
+            tasks.append(("context", "context", params))
+    for measure in ("bf16", "compile"):
+        if measure in options.measures:
+            tasks.append((measure, measure, {"batch": variant_batch}))
     return tasks
 
 
@@ -227,7 +307,7 @@ def _dataset(options: BenchOptions, folder: Path) -> dict[str, Any]:
 
     if options.data_root is not None:
         return {"root": str(options.data_root), "generated": False}
-    size = frame_size(load_bench_recipe(options.config))
+    size = frame_size(load_bench_recipe(options.config, options.overrides))
     if options.quick:
         info = generate_dataset(folder / "synthcat", (160, 120), scenes=1, frames_per_scene=4)
     else:
@@ -255,7 +335,7 @@ def run_bench(options: BenchOptions, log: Any = print, checkpoint: Any = None) -
         torch.set_num_threads(options.threads)
     if options.quick:
         options = dataclasses.replace(options, repeat=1, images=min(options.images, 100))
-    loaded = load_bench_recipe(options.config)  # fail early on a bad recipe
+    loaded = load_bench_recipe(options.config, options.overrides)  # fail early on a bad recipe
     report: dict[str, Any] = {
         "benchmark": "gce bench",
         "config": options.config,
@@ -293,7 +373,8 @@ def run_bench(options: BenchOptions, log: Any = print, checkpoint: Any = None) -
         for section, task, params in tasks:
             shown = {k: v for k, v in params.items() if k not in ("limit_gflops", "root")}
             log(f"{task} {shown}")
-            runner = run_isolated if options.isolate else run_task
+            # peak memory is only honest in a process of its own: the memory runs always spawn
+            runner = run_isolated if options.isolate or section == "memory" else run_task
             result = runner(task, params, options)
             if "error" in result:
                 log(f"  failed: {result['error']}")
@@ -310,6 +391,8 @@ def run_bench(options: BenchOptions, log: Any = print, checkpoint: Any = None) -
     report["machine"]["load_average_at_end"] = machine.load_average()
     report["machine"]["finished_at"] = datetime.datetime.now().isoformat(timespec="seconds")
     report["wall_s"] = time.perf_counter() - started
+    if report.get("memory"):
+        report["memory_summary"] = summarise_memory(report["memory"])
     report["targets"] = check_targets(report)
     report["complete"] = True
     return report

@@ -81,14 +81,23 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         )
     )
 
-    rss = step["peak_rss_mb"] if step else None
+    memory = report.get("memory_summary") or {}
+    if memory.get("runs"):
+        rss = memory["median_peak_rss_mb"]
+        note = (
+            f"median of {memory['runs']} isolated spawned runs, spread {memory['spread_mb']:.0f} "
+            f"MB{scope}"
+        )
+    else:
+        rss = step["peak_rss_mb"] if step else None
+        note = f"{report.get('rss_method', '')}{scope}" if step else "not measured"
     rows.append(
         _target(
             "batch-36 training step peak RSS (MB)",
             "< 8000",
             rss,
             None if rss is None else rss < 8000,
-            f"{report.get('rss_method', '')}{scope}" if step else "not measured",
+            note,
         )
     )
 

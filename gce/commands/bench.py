@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="paper",
         help="paper (recipes/housecat.yaml), demo (recipes/synthcat.yaml) or a recipe file",
     )
+    parser.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="recipe overrides as gce fit takes them (pose.network.activation_checkpointing=false)",
+    )
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--out", help="JSON file (default docs/benchmarks/bench-...-DATE.json)")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
@@ -98,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         profile=args.profile,
         threads=args.threads,
         clock=args.clock,
+        overrides=tuple(args.overrides),
     )
     log = Console(stderr=True, highlight=False, markup=False)
     name = Path(args.config).stem if args.config.endswith((".yaml", ".yml")) else args.config

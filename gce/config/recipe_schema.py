@@ -75,6 +75,9 @@ class TrainerConfig:
         limit_val_batches: Fraction or count of validation batches (debugging).
         num_sanity_val_steps: Validation steps run before training.
         enable_progress_bar: Show the rich progress bar.
+        compile: ``torch.compile`` the pose network's dense blocks (detector, GAFA blocks, NOCS
+            predictor, reconstructor, pose head) before training; the point sampling stays
+            eager. Measured in ``gce bench --measures compile`` (docs/performance.md).
     """
 
     accelerator: str = "auto"
@@ -89,6 +92,7 @@ class TrainerConfig:
     limit_val_batches: int | float | None = None
     num_sanity_val_steps: int = 0
     enable_progress_bar: bool = True
+    compile: bool = False
 
 
 @dataclasses.dataclass

@@ -11,6 +11,7 @@ import torch
 
 from gce.bench.flops import count_flops
 from gce.bench.reformulations import agpose_point_features, projection_flops
+from gce.bench.runner import MEASURES
 from gce.models.attention import MultiheadAttention
 from gce.models.image_features import PointImageFeatures
 from helpers.tiny_recipes import TINY_NETWORK
@@ -64,6 +65,8 @@ def test_bench_runs_end_to_end_and_writes_the_documented_json(
     recipe.write_text(TINY_BENCH.format(runs=tmp_path / "runs", root=synthcat_root))
     out = tmp_path / "bench.json"
     args = ["bench", "--config", str(recipe), "--quick", "--in-process", "--threads", "1"]
+    # every measure but compile, whose inductor build takes minutes (test_compile_measure below)
+    args += ["--measures", ",".join(m for m in MEASURES if m != "compile")]
     code = main([*args, "--data-root", str(synthcat_root), "--out", str(out)])
     assert code == 0
     report = json.loads(out.read_text())
@@ -86,11 +89,41 @@ def test_bench_runs_end_to_end_and_writes_the_documented_json(
     assert [r["workers"] for r in report["datamodule"]] == [0, 2]
     assert all(r["samples_per_s"] > 0 for r in report["datamodule"])
     assert report["evaluate"]["images"] == 100 and report["evaluate"]["seconds"] > 0
+    assert report["memory_summary"]["runs"] == 1 == len(report["memory"])  # quick: one run
+    assert report["memory"][0]["batch"] == 36
+    context = {r["with_image_encoder"]: r for r in report["context"]}
+    assert set(context) == {True, False}
+    for row in context.values():
+        assert row["ratio"] == pytest.approx(
+            row["full_ms_per_object"] / row["without_context_ms_per_object"]
+        )
+        assert row["baseline"]["overrides"][1] == "pose.prior={name: none}"
+    (bf16,) = report["bf16"]
+    assert bf16["bf16_ms_per_object"] > 0 and bf16["needs_gpu_to_mean_anything"]
+    assert 0 < bf16["deviation"]["translation_m_max"] < 0.5  # lower precision, same network
     targets = {t["target"]: t for t in report["targets"]}
     assert len(targets) == 6
     assert targets["gce evaluate, 2,750 images (s)"]["met"] is None  # 100 images: not judged
     rss = targets["batch-36 training step peak RSS (MB)"]
     assert rss["met"] is (rss["measured"] < 8000)
+    assert rss["measured"] == report["memory_summary"]["median_peak_rss_mb"]
+
+
+def test_compile_measure_reports_compilation_apart(tmp_path: Path, synthcat_root: Path) -> None:
+    from gce.bench.model import build_bench_model
+    from gce.bench.variants import measure_compile
+
+    recipe = tmp_path / "tiny_bench.yaml"
+    recipe.write_text(TINY_BENCH.format(runs=tmp_path / "runs", root=synthcat_root))
+    model = build_bench_model(str(recipe))
+    # the eager backend traces with dynamo but builds no kernels: the suite stays fast
+    result = measure_compile(model, 2, 1, "cpu", backend="eager")
+    assert result["compile_wall_s"] > 0 and result["compiled_ms_per_object"] > 0
+    # the same function: equal up to float rounding (a random network's rotation comes from an
+    # ill-conditioned SVD, so its angle moves more than the tensors it is made from)
+    assert result["deviation"]["keypoint_nocs_max"] < 1e-4
+    assert result["deviation"]["translation_m_max"] < 1e-4
+    assert result["deviation"]["rotation_deg_max"] < 1.0
 
 
 def test_bench_rejects_an_unknown_measure(capsys: pytest.CaptureFixture[str]) -> None:

@@ -182,6 +182,8 @@ class PoseStage(Stage):
             from gce.ssr.shape_bank import load_shape_bank
 
             network.prior.bind(load_shape_bank(inputs, network.fusion.prototype_tokens))
+        if recipe.trainer.compile:
+            network.compile_dense()
         return datamodule, network
 
     def task(self, network: Any, total_steps: int = 1, results_dir: Path | None = None) -> Any:
