@@ -84,7 +84,7 @@ class BenchOptions:
     overrides: tuple[str, ...] = ()
 
 
-_MODEL_CACHE: dict[tuple[str, str], Any] = {}
+_MODEL_CACHE: dict[tuple[str, str, tuple[str, ...]], Any] = {}
 
 
 def _model(options: BenchOptions) -> Any:

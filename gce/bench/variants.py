@@ -139,9 +139,13 @@ def measure_context_cost(
             times[name] = seconds(timed(forward, repeat), clock)
         else:
             network, (batch, tokens) = _forward_on_tokens(bench_model, batch_size)
-            times[name] = seconds(
-                timed(lambda n=network, b=batch, t=tokens: _run(n, b, t), repeat), clock
-            )
+
+            def forward_on_tokens(
+                network: Any = network, batch: Any = batch, tokens: Any = tokens
+            ) -> None:
+                _run(network, batch, tokens)
+
+            times[name] = seconds(timed(forward_on_tokens, repeat), clock)
     ratio = times["full"] / times["without_context"]
     return {
         "batch": batch_size,

@@ -163,8 +163,9 @@ class GCEPoseNet(nn.Module):
         there.
         """
         for module in self.modules():
-            if module is not self and hasattr(module, "set_activation_checkpointing"):
-                module.set_activation_checkpointing(enabled)
+            switch = getattr(module, "set_activation_checkpointing", None)
+            if module is not self and callable(switch):
+                switch(enabled)
 
     def image_tokens(self, image: Tensor) -> Tensor:
         """Run the image encoder (without autograd when it has no trainable weights)."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -150,7 +150,8 @@ class ShapeRegressor(nn.Module):
         keys = {getattr(encoder, "sampling_key", None) for encoder in self.encoders}
         if len(keys) != 1 or None in keys:
             return None
-        return self.encoders[0].sample(points)
+        encoder: Any = self.encoders[0]
+        return encoder.sample(points)
 
     def forward(self, points: Tensor, category: Tensor) -> tuple[Tensor, Tensor]:
         """Predict shape codes and scales.

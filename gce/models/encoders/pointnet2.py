@@ -350,7 +350,8 @@ class PointNet2MSG(PointEncoder):
                 f"{self.sampling_key} on {tuple(xyz.shape[:2])}"
             )
         level_xyz, level_features = [xyz], [features]
-        for sa, samples in zip(self.SA_modules, plan.levels, strict=True):
+        for module, samples in zip(self.SA_modules, plan.levels, strict=True):
+            sa = cast(_SetAbstractionMSG, module)
             level_features.append(
                 maybe_checkpoint(
                     self.activation_checkpointing,
@@ -401,8 +402,8 @@ class PointNet2MSG(PointEncoder):
 
     def _sample(self, xyz: Tensor) -> SamplingPlan:
         levels, level_xyz = [], xyz
-        for sa in self.SA_modules:
-            levels.append(sa.sample(level_xyz))
+        for module in self.SA_modules:
+            levels.append(cast(_SetAbstractionMSG, module).sample(level_xyz))
             level_xyz = levels[-1].new_xyz
         return SamplingPlan(self.sampling_key, tuple(levels))
 
