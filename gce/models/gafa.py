@@ -63,7 +63,7 @@ def _channels_last(layers: nn.Sequential, x: Tensor) -> Tensor:
     for layer in layers:
         if isinstance(layer, nn.Conv1d):
             x = F.linear(x, layer.weight[:, :, 0], layer.bias)
-        elif isinstance(layer, nn.BatchNorm1d):
+        elif isinstance(layer, nn.modules.batchnorm._BatchNorm):  # also its DDP sync forms
             x = layer(x.reshape(-1, x.shape[-1])).view(x.shape)
         else:
             x = layer(x)

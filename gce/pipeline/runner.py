@@ -355,7 +355,7 @@ class Pipeline:
                 )
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
         for name in selected:  # fail before stage 1 trains, not after stage 2
-            if force or self.store.get(name, self.artifact_hash(name)) is None:
+            if force or not self.store.has(name, self.artifact_hash(name)):
                 self._stages[name].preflight()
         results = []
         for name in selected:

@@ -38,7 +38,7 @@ prototypes:
 POSE = """
 pose:
   fusion: {{name: {fusion}}}
-  prior: {{name: instance_semantic}}
+  prior: {{name: instance_semantic, semantic_dim: 16}}
 """
 
 
