@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, bounded, check_ranges
+
 
 @dataclasses.dataclass
 class NetworkConfig:
@@ -36,25 +38,26 @@ class NetworkConfig:
             (AG-Pose's order); equal outputs up to float rounding.
     """
 
-    feature_dim: int = 256
-    image_feature_dim: int = 128
-    num_keypoints: int = 96
-    attention_heads: int = 4
-    attention_ffn: int = 256
-    detector_blocks: int = 4
-    detector_temperature: float = 0.1
-    gafa_neighbours: tuple[int, ...] = (16, 32)
-    gafa_tau: float = 5.0
-    nocs_hidden: int = 512
-    nocs_blocks: int = 2
-    nocs_bins: int = 64
-    reconstructor_hidden: int = 512
-    points_per_keypoint: int = 10
-    pose_hidden: int = 512
-    pose_bottleneck: int = 256
+    feature_dim: int = bounded(256, AT_LEAST_ONE)
+    image_feature_dim: int = bounded(128, AT_LEAST_ONE)
+    num_keypoints: int = bounded(96, AT_LEAST_ONE)
+    attention_heads: int = bounded(4, AT_LEAST_ONE)
+    attention_ffn: int = bounded(256, AT_LEAST_ONE)
+    detector_blocks: int = bounded(4, AT_LEAST_ONE)
+    detector_temperature: float = bounded(0.1, POSITIVE)
+    gafa_neighbours: tuple[int, ...] = bounded((16, 32), AT_LEAST_ONE)
+    gafa_tau: float = bounded(5.0, POSITIVE)
+    nocs_hidden: int = bounded(512, AT_LEAST_ONE)
+    nocs_blocks: int = bounded(2, AT_LEAST_ONE)
+    nocs_bins: int = bounded(64, AT_LEAST_ONE)
+    reconstructor_hidden: int = bounded(512, AT_LEAST_ONE)
+    points_per_keypoint: int = bounded(10, AT_LEAST_ONE)
+    pose_hidden: int = bounded(512, AT_LEAST_ONE)
+    pose_bottleneck: int = bounded(256, AT_LEAST_ONE)
     image_projection_order: Literal["project_first", "sample_first"] = "project_first"
 
     def __post_init__(self) -> None:
+        check_ranges(self)
         if not 0 < self.image_feature_dim < self.feature_dim:
             raise ValueError(
                 f"image_feature_dim must lie in (0, feature_dim={self.feature_dim}), got "
@@ -91,11 +94,11 @@ class PoseLossConfig:
     """
 
     variant: Literal["paper", "agpose"] = "paper"
-    weights: dict[str, float] | None = None
-    tau1: float = 0.1
-    tau2: float = 0.2
+    weights: dict[str, float] | None = bounded(None, NON_NEGATIVE)
+    tau1: float = bounded(0.1, POSITIVE)
+    tau2: float = bounded(0.2, POSITIVE)
     diversity_reduction: Literal["sum", "mean"] = "sum"
-    agpose_diversity_threshold: float = 0.01
+    agpose_diversity_threshold: float = bounded(0.01, POSITIVE)
     object_aware: bool = True
-    nocs_beta: float = 0.1
+    nocs_beta: float = bounded(0.1, NON_NEGATIVE)
     canonicalize_symmetric: bool = True

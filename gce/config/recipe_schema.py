@@ -13,16 +13,56 @@ model, §3.2), ``prototypes`` (semantic prototypes, §3.2 and appendix), ``shape
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import Any, Literal
 
 from gce.config.network import NetworkConfig, PoseLossConfig
-from gce.config.schema import component_field
+from gce.config.schema import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    Range,
+    bounded,
+    check_ranges,
+    component_field,
+)
 from gce.config.stage_configs import PrototypesConfig, ShapeStage1Config, ShapeStage2Config
 
 StageName = Literal["shape_stage1", "prototypes", "shape_stage2", "pose"]
 
 STAGE_NAMES: tuple[StageName, ...] = ("shape_stage1", "prototypes", "shape_stage2", "pose")
 """The pipeline's stages, in the order they must run."""
+
+_DEVICE_STRING = re.compile(r"^\s*(auto|-1|\d+\s*(,\s*\d+\s*)*,?)\s*$")
+
+
+def check_devices(value: int | str | list[int]) -> str | None:
+    """Return why ``trainer.devices`` is not something Lightning accepts, or None.
+
+    Lightning takes a count (``>= 1``; ``-1`` for every device), a list of device indices, or
+    a string of either (``"auto"``, ``"2"``, ``"0,1"``).
+    """
+    fix = "use a count >= 1, -1 (every device), a list of device indices such as [0, 1], or auto"
+    if isinstance(value, int):
+        return None if value >= 1 or value == -1 else f"{value} is out of range: {fix}."
+    if isinstance(value, list):
+        if not value or min(value) < 0 or len(set(value)) != len(value):
+            return f"{value} is not a list of distinct device indices >= 0: {fix}."
+        return None
+    match = _DEVICE_STRING.match(value)
+    if match is None or value.strip().strip(",") in {"0", ""}:
+        return f"{value!r} is not a device count or list: {fix}."
+    return None
+
+
+def check_batch_limit(value: int | float | None) -> str | None:
+    """Return why a ``limit_*_batches`` value is invalid: a count >= 0 or a fraction in [0, 1]."""
+    if value is None or (isinstance(value, int) and value >= 0):
+        return None
+    if isinstance(value, float) and 0.0 <= value <= 1.0:
+        return None
+    return f"{value!r} is out of range: a batch count >= 0 or a fraction in [0, 1]."
 
 
 @dataclasses.dataclass
@@ -78,16 +118,22 @@ class TrainerConfig:
     """
 
     accelerator: str = "auto"
-    devices: int | str | list[int] = "auto"
+    devices: int | str | list[int] = dataclasses.field(
+        default="auto", metadata={"check": check_devices}
+    )
     strategy: str = "auto"
-    num_nodes: int = 1
+    num_nodes: int = bounded(1, AT_LEAST_ONE)
     precision: str = "32-true"
     sync_batchnorm: bool = False
     deterministic: bool = False
-    log_every_n_steps: int = 10
-    limit_train_batches: int | float | None = None
-    limit_val_batches: int | float | None = None
-    num_sanity_val_steps: int = 0
+    log_every_n_steps: int = bounded(10, AT_LEAST_ONE)
+    limit_train_batches: int | float | None = dataclasses.field(
+        default=None, metadata={"check": check_batch_limit}
+    )
+    limit_val_batches: int | float | None = dataclasses.field(
+        default=None, metadata={"check": check_batch_limit}
+    )
+    num_sanity_val_steps: int = bounded(0, Range(0, also=(-1,), note="-1: every validation batch"))
     enable_progress_bar: bool = True
 
 
@@ -105,9 +151,9 @@ class EvaluationConfig:
 
     protocol: Literal["nocs", "housecat6d"] = "housecat6d"
     iou: Literal["legacy", "corrected", "both"] = "legacy"
-    degrees: list[float] | None = None
-    shifts_cm: list[float] | None = None
-    iou_thresholds: list[float] | None = None
+    degrees: list[float] | None = bounded(None, NON_NEGATIVE)
+    shifts_cm: list[float] | None = bounded(None, NON_NEGATIVE)
+    iou_thresholds: list[float] | None = bounded(None, PROBABILITY)
 
 
 @dataclasses.dataclass
@@ -124,10 +170,10 @@ class OptimizerConfig:
         weight_decay: Adam weight decay (0).
     """
 
-    base_lr: float = 2e-5
-    max_lr: float = 5e-4
-    cycles: int = 3
-    weight_decay: float = 0.0
+    base_lr: float = bounded(2e-5, POSITIVE)
+    max_lr: float = bounded(5e-4, POSITIVE)
+    cycles: int = bounded(3, AT_LEAST_ONE)
+    weight_decay: float = bounded(0.0, NON_NEGATIVE)
 
 
 @dataclasses.dataclass
@@ -153,7 +199,7 @@ class PoseConfig:
             the test split is scored after the last epoch regardless.
     """
 
-    seed: int = 0
+    seed: int = bounded(0, NON_NEGATIVE)
     image_encoder: Any = component_field("gce.encoders", {"name": "dinov2_vits14"})
     observation_tokens: str | None = "value"
     point_encoder: Any = component_field("gce.encoders", {"name": "pointnet2_msg"})
@@ -162,14 +208,13 @@ class PoseConfig:
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     loss: PoseLossConfig = dataclasses.field(default_factory=PoseLossConfig)
     optimizer: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
-    epochs: int = 150
-    steps_per_epoch: int | None = None
-    checkpoint_every_n_epochs: int | None = 10
-    val_every_n_epochs: int = 1
+    epochs: int = bounded(150, NON_NEGATIVE)
+    steps_per_epoch: int | None = bounded(None, AT_LEAST_ONE)
+    checkpoint_every_n_epochs: int | None = bounded(10, AT_LEAST_ONE)
+    val_every_n_epochs: int = bounded(1, AT_LEAST_ONE)
 
     def __post_init__(self) -> None:
-        if self.val_every_n_epochs < 1:
-            raise ValueError(f"val_every_n_epochs must be >= 1, got {self.val_every_n_epochs}")
+        check_ranges(self)
 
 
 @dataclasses.dataclass
@@ -196,7 +241,7 @@ class Recipe:
     name: str
     description: str = ""
     plugins: list[str] = dataclasses.field(default_factory=list)
-    seed: int = 0
+    seed: int = bounded(0, NON_NEGATIVE)
     stages: list[StageName] = dataclasses.field(default_factory=lambda: list(STAGE_NAMES))
     paths: PathsConfig = dataclasses.field(default_factory=PathsConfig)
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)

@@ -11,12 +11,22 @@ Supported field types: ``int``, ``float`` (ints are accepted), ``bool``, ``str``
 ``tuple[A, B]``, ``dict[str, T]`` and nested dataclasses. A field whose metadata has
 ``group`` is a component node (``{name: ..., **params}``) checked in a second phase against
 the ``Config`` of the plugin its name selects.
+
+Numeric ranges: a field whose metadata has ``range`` (a :class:`Range`, or a ``(low, high)``
+pair of inclusive bounds where ``None`` means unbounded) has every number of its value checked
+(a scalar, or each item of a list or tuple, nested ones too); :func:`bounded` declares such a
+field. A field whose metadata has ``check`` (a callable returning a problem or ``None``) gets
+that check. Both are part of validation, so a plugin's own ``Config`` gets them too::
+
+    epochs: int = bounded(150, NON_NEGATIVE)
+    dropout: float = dataclasses.field(default=0.0, metadata={"range": (0, 1)})
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -56,6 +66,139 @@ class ValidationContext:
         origin = self.origin_of(path)
         where = f"{path} (from {origin})" if origin else path or "<root>"
         self.errors.append(f"{where}: {message}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric field.
+
+    Attributes:
+        low: Lower bound (None: unbounded).
+        high: Upper bound (None: unbounded).
+        low_open: The lower bound itself is excluded (``> low``).
+        high_open: The upper bound itself is excluded (``< high``).
+        also: Values allowed besides the interval (e.g. ``-1`` for "every device").
+        note: Said after the range in messages (e.g. what ``also`` means).
+    """
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    also: tuple[float, ...] = ()
+    note: str = ""
+
+    def contains(self, value: float) -> bool:
+        """Whether ``value`` is allowed (NaN and infinities never are, when bounded)."""
+        if value in self.also:
+            return True
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.high_open else value <= self.high)
+
+    def describe(self) -> str:
+        """The range in words: ``>= 0``, ``> 0``, ``in [0, 1]``, ``in [0, 1)``."""
+        if self.low is not None and self.high is not None:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            text = f"in {left}{_number(self.low)}, {_number(self.high)}{right}"
+        elif self.low is not None:
+            text = f"{'>' if self.low_open else '>='} {_number(self.low)}"
+        elif self.high is not None:
+            text = f"{'<' if self.high_open else '<='} {_number(self.high)}"
+        else:
+            text = "a finite number"
+        if self.also:
+            text += " or " + " or ".join(_number(v) for v in self.also)
+        return f"{text} ({self.note})" if self.note else text
+
+
+def _number(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else str(value)
+
+
+NON_NEGATIVE = Range(0)
+"""``>= 0``: epochs, worker counts, weights of loss terms, seeds."""
+POSITIVE = Range(0, low_open=True)
+"""``> 0``: learning rates, temperatures, radii, thresholds."""
+AT_LEAST_ONE = Range(1)
+"""``>= 1``: batch sizes, point counts, widths, heads, intervals."""
+PROBABILITY = Range(0, 1)
+"""``in [0, 1]``: probabilities and fractions."""
+DROPOUT = Range(0, 1, high_open=True)
+"""``in [0, 1)``: dropout rates (1 would zero every activation)."""
+
+
+def bounded(default: Any, allowed: Range | tuple[float | None, float | None], doc: str = "") -> Any:
+    """Declare a dataclass field whose numbers must lie in ``allowed``.
+
+    Args:
+        default: The default value (a list is copied per instance).
+        allowed: A :class:`Range`, or ``(low, high)`` inclusive bounds (``None``: unbounded).
+        doc: Optional description kept in the field metadata.
+    """
+    metadata = {"range": allowed, "doc": doc}
+    if isinstance(default, list | dict):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def field_range(field: dataclasses.Field[Any]) -> Range | None:
+    """Return a field's declared :class:`Range` (metadata ``range``), or None."""
+    allowed = field.metadata.get("range")
+    if allowed is None or isinstance(allowed, Range):
+        return allowed
+    low, high = allowed
+    return Range(low, high)
+
+
+def _numbers(value: Any) -> list[tuple[str, float]]:
+    """``(key suffix, number)`` for every number in a scalar or a (nested) sequence or mapping."""
+    if isinstance(value, bool):
+        return []
+    if isinstance(value, int | float):
+        return [("", value)]
+    if isinstance(value, list | tuple):
+        return [
+            (f"[{index}]{suffix}", number)
+            for index, item in enumerate(value)
+            for suffix, number in _numbers(item)
+        ]
+    if isinstance(value, Mapping):
+        return [
+            (f".{key}{suffix}", number)
+            for key, item in value.items()
+            for suffix, number in _numbers(item)
+        ]
+    return []
+
+
+def range_problems(field: dataclasses.Field[Any], value: Any) -> list[tuple[str, str]]:
+    """Return ``(index suffix, problem)`` for every value of ``field`` its metadata rejects."""
+    problems = []
+    allowed = field_range(field)
+    if allowed is not None:
+        for suffix, number in _numbers(value):
+            if not allowed.contains(number):
+                problem = f"{number!r} is out of range: must be {allowed.describe()}."
+                problems.append((suffix, problem))
+    check = field.metadata.get("check")
+    if check is not None and not problems:
+        problem = check(value)
+        if problem:
+            problems.append(("", problem))
+    return problems
+
+
+def check_ranges(instance: Any) -> None:
+    """Raise ``ValueError`` naming the first field of a dataclass instance out of its range.
+
+    For ``__post_init__`` of configs that are also built directly, not only from recipes.
+    """
+    for field in dataclasses.fields(instance):
+        for suffix, problem in range_problems(field, getattr(instance, field.name)):
+            raise ValueError(f"{field.name}{suffix}: {problem}")
 
 
 def component_field(group: str, default: Any = _MISSING, doc: str = "") -> Any:
@@ -211,13 +354,16 @@ def _check_dataclass(cls: type, data: Mapping[str, Any], path: str, ctx: Validat
             converted = _check_component(group, data[name], key_path, ctx)
         else:
             converted = _check(hints[name], data[name], key_path, ctx)
+            if converted is not _MISSING:
+                for suffix, problem in range_problems(field, converted):
+                    ctx.error(f"{key_path}{suffix}", problem)
         if converted is not _MISSING:
             values[name] = converted
     if ctx.errors:
         return _MISSING
     try:
         return cls(**values)
-    except (TypeError, ValueError) as error:  # a __post_init__ check in the dataclass
+    except (TypeError, ValueError, ArithmeticError) as error:  # a __post_init__ check
         ctx.error(path, str(error))
         return _MISSING
 

@@ -10,7 +10,15 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar, Literal
 
-from gce.config.schema import component_field
+from gce.config.schema import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    Range,
+    bounded,
+    component_field,
+)
 
 
 @dataclasses.dataclass
@@ -59,30 +67,30 @@ class ShapeStage1Config:
         batch_size: Clouds per batch (deep-linear-shapes: min(128, instances)).
     """
 
-    num_points: int = 1024
-    num_basis: int = 5
+    num_points: int = bounded(1024, AT_LEAST_ONE)
+    num_basis: int = bounded(5, AT_LEAST_ONE)
     basis: Literal["pointwise", "parametric"] = "pointwise"
-    parametric_hidden: tuple[int, ...] = (128, 128, 128)
+    parametric_hidden: tuple[int, ...] = bounded((128, 128, 128), AT_LEAST_ONE)
     scale_parametrisation: Literal["exp", "softplus"] = "exp"
     prototype_init: Literal["kmeans++", "medoid", "random"] = "kmeans++"
-    kmeans_iterations: int = 5
-    lr: float = 1e-3
-    code_lr: float | None = None
-    epochs: int = 1000
+    kmeans_iterations: int = bounded(5, NON_NEGATIVE)
+    lr: float = bounded(1e-3, POSITIVE)
+    code_lr: float | None = bounded(None, POSITIVE)
+    epochs: int = bounded(1000, NON_NEGATIVE)
     scale_phase: bool = True
-    plateau_tolerance: float = 1e-3
-    plateau_patience: int = 10
-    phase_max_epochs: int = 100
-    phase_min_epochs: int = 1
-    code_init_std: float = 1.0
-    code_regularisation: float = 0.0
+    plateau_tolerance: float = bounded(1e-3, NON_NEGATIVE)
+    plateau_patience: int = bounded(10, AT_LEAST_ONE)
+    phase_max_epochs: int = bounded(100, NON_NEGATIVE)
+    phase_min_epochs: int = bounded(1, NON_NEGATIVE)
+    code_init_std: float = bounded(1.0, NON_NEGATIVE)
+    code_regularisation: float = bounded(0.0, NON_NEGATIVE)
     basis_normalisation: Literal["unit_rms", "none"] = "unit_rms"
     fold_mean_code: bool = False
     fold_mean_scale: bool = True
-    seed: int = 0
-    cloud_points: int | None = None
-    dense_points: int = 10000
-    batch_size: int = 128
+    seed: int = bounded(0, NON_NEGATIVE)
+    cloud_points: int | None = bounded(None, AT_LEAST_ONE)
+    dense_points: int = bounded(10000, AT_LEAST_ONE)
+    batch_size: int = bounded(128, AT_LEAST_ONE)
 
 
 @dataclasses.dataclass
@@ -120,19 +128,19 @@ class ShapeStage2Config:
 
     encoder: Any = component_field("gce.encoders", {"name": "pointnet2_msg"})
     shared_encoder: bool = False
-    head_hidden: tuple[int, ...] = (256, 128)
-    lambda_cd: float = 1.0
-    lambda_para: float = 0.1
-    lambda_code: float = 1.0
-    lambda_scale: float = 0.1
+    head_hidden: tuple[int, ...] = bounded((256, 128), AT_LEAST_ONE)
+    lambda_cd: float = bounded(1.0, NON_NEGATIVE)
+    lambda_para: float = bounded(0.1, NON_NEGATIVE)
+    lambda_code: float = bounded(1.0, NON_NEGATIVE)
+    lambda_scale: float = bounded(0.1, NON_NEGATIVE)
     l1_reduction: Literal["mean", "sum"] = "mean"
-    lr: float = 1e-3
-    epochs: int = 30
-    batch_size: int = 32
-    num_points: int | None = None
-    augment_p: float = 0.5
-    augment_rotation_deg: float = 20.0
-    seed: int = 0
+    lr: float = bounded(1e-3, POSITIVE)
+    epochs: int = bounded(30, NON_NEGATIVE)
+    batch_size: int = bounded(32, AT_LEAST_ONE)
+    num_points: int | None = bounded(None, AT_LEAST_ONE)
+    augment_p: float = bounded(0.5, PROBABILITY)
+    augment_rotation_deg: float = bounded(20.0, (0, 180))
+    seed: int = bounded(0, NON_NEGATIVE)
 
 
 @dataclasses.dataclass
@@ -177,22 +185,22 @@ class PrototypesConfig:
         visualise: Write the PCA colour PLY / PNG per category into ``viz/`` (not hashed).
     """
 
-    seed: int = 0
+    seed: int = bounded(0, NON_NEGATIVE)
     image_encoder: Any = component_field("gce.encoders", None)
     token_type: str | None = None
-    image_size: int = 224
-    fov_degrees: float = 50.0
-    camera_distance: float = 1.3
+    image_size: int = bounded(224, AT_LEAST_ONE)
+    fov_degrees: float = bounded(50.0, Range(0, 180, low_open=True, high_open=True))
+    camera_distance: float = bounded(1.3, POSITIVE)
     light_position: tuple[float, ...] | None = None
-    ambient: float = 0.5
-    diffuse: float = 0.3
-    specular: float = 0.2
+    ambient: float = bounded(0.5, NON_NEGATIVE)
+    diffuse: float = bounded(0.3, NON_NEGATIVE)
+    specular: float = bounded(0.2, NON_NEGATIVE)
     albedo: Literal["untextured", "parts", "texture"] = "untextured"
-    background: tuple[int, ...] = (255, 255, 255)
-    knn: int = 200
+    background: tuple[int, ...] = bounded((255, 255, 255), (0, 255))
+    knn: int = bounded(200, AT_LEAST_ONE)
     normalise: Literal["none", "before", "after"] = "none"
     device: str = "cpu"
-    views_per_batch: int = 8
+    views_per_batch: int = bounded(8, AT_LEAST_ONE)
     visualise: bool = True
 
     UNHASHED: ClassVar[tuple[str, ...]] = ("device", "views_per_batch", "visualise")

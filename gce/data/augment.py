@@ -44,6 +44,7 @@ import torch
 from kornia.color import hsv_to_rgb, rgb_to_hsv
 from torch import Tensor
 
+from gce.config.schema import NON_NEGATIVE, POSITIVE, PROBABILITY, bounded
 from gce.geometry.rotations import euler_xyz_to_matrix
 
 __all__ = [
@@ -63,6 +64,15 @@ _SCALARS_PER_SAMPLE = 8
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
+
+
+def _check_jitter(value: tuple[float, ...]) -> str | None:
+    """Why ``color_jitter`` is not ColorJitter's (brightness, contrast, saturation, hue)."""
+    if len(value) != 4:
+        return f"{list(value)} has {len(value)} values; give brightness, contrast, saturation, hue."
+    if min(value) < 0 or value[3] > 0.5:
+        return f"{list(value)} is out of range: each value >= 0, and the hue (last) <= 0.5."
+    return None
 
 
 @dataclasses.dataclass
@@ -86,17 +96,19 @@ class AugmentConfig:
     """
 
     photometric: bool = True
-    color_jitter: tuple[float, ...] = (0.4, 0.4, 0.4, 0.3)
+    color_jitter: tuple[float, ...] = dataclasses.field(
+        default=(0.4, 0.4, 0.4, 0.3), metadata={"check": _check_jitter}
+    )
     hsv_boost: bool = True
-    sharpen_p: float = 0.2
-    motion_blur_p: float = 0.2
-    gaussian_blur_p: float = 0.2
+    sharpen_p: float = bounded(0.2, PROBABILITY)
+    motion_blur_p: float = bounded(0.2, PROBABILITY)
+    gaussian_blur_p: float = bounded(0.2, PROBABILITY)
     pixel_noise: bool = True
     geometric: bool = True
-    geometric_p: float = 1.0
-    rotation_deg: float = 20.0
-    scale_range: tuple[float, ...] = (0.8, 1.2)
-    shift: float = 0.02
+    geometric_p: float = bounded(1.0, PROBABILITY)
+    rotation_deg: float = bounded(20.0, (0, 180))
+    scale_range: tuple[float, ...] = bounded((0.8, 1.2), POSITIVE)
+    shift: float = bounded(0.02, NON_NEGATIVE)
 
     @classmethod
     def off(cls) -> AugmentConfig:

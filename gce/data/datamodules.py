@@ -29,6 +29,7 @@ from typing import Any, ClassVar, Literal, cast
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, bounded
 from gce.data.augment import AugmentConfig, BatchAugmenter
 from gce.data.datasets import (
     EpochSampler,
@@ -97,26 +98,26 @@ class DataConfig:
 
     root: str = "data/housecat6d"
     format: Literal["housecat6d", "nocs"] = "housecat6d"
-    batch_size: int = 36
-    eval_batch_size: int = 36
-    num_workers: int = 4
-    seed: int = 0
+    batch_size: int = bounded(36, AT_LEAST_ONE)
+    eval_batch_size: int = bounded(36, AT_LEAST_ONE)
+    num_workers: int = bounded(4, NON_NEGATIVE)
+    seed: int = bounded(0, NON_NEGATIVE)
     skip_bad: bool = False
-    num_points: int = 1024
-    image_size: int = 224
-    model_points: int = 1024
+    num_points: int = bounded(1024, AT_LEAST_ONE)
+    image_size: int = bounded(224, AT_LEAST_ONE)
+    model_points: int = bounded(1024, NON_NEGATIVE)
     fill_depth: bool = True
     point_jitter: bool = True
     extra_channels: tuple[str, ...] = ("parts",)
-    min_test_pixels: int = 16
-    frame_cache: int = 1
+    min_test_pixels: int = bounded(16, NON_NEGATIVE)
+    frame_cache: int = bounded(1, AT_LEAST_ONE)
     val_split: str | None = "val"
     test_split: str = "test"
     augment_train: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     augment_val: AugmentConfig = dataclasses.field(default_factory=AugmentConfig.off)
     source: Literal["real", "camera", "camera+real"] = "real"
-    mix: tuple[int, ...] = (30, 10)
-    batches_per_epoch: int = 4000
+    mix: tuple[int, ...] = bounded((30, 10), NON_NEGATIVE)
+    batches_per_epoch: int = bounded(4000, AT_LEAST_ONE)
     test_masks: Literal["segmentation", "gt"] = "segmentation"
     mug_frame: Literal["spd", "nocs"] = "spd"
     mug_test_labels: Literal["nocs", "spd"] = "nocs"
@@ -449,19 +450,19 @@ class SynthGenerateConfig:
         workers: Parallel worker processes.
     """
 
-    scenes: int = 8
-    frames_per_scene: int = 8
-    instances_per_category: int = 4
-    heldout_per_category: int = 1
-    val_scenes: int = 1
-    val_heldout_per_category: int = 0
-    test_scenes: int = 2
-    width: int = 320
-    height: int = 240
+    scenes: int = bounded(8, NON_NEGATIVE)
+    frames_per_scene: int = bounded(8, AT_LEAST_ONE)
+    instances_per_category: int = bounded(4, AT_LEAST_ONE)
+    heldout_per_category: int = bounded(1, NON_NEGATIVE)
+    val_scenes: int = bounded(1, NON_NEGATIVE)
+    val_heldout_per_category: int = bounded(0, NON_NEGATIVE)
+    test_scenes: int = bounded(2, NON_NEGATIVE)
+    width: int = bounded(320, AT_LEAST_ONE)
+    height: int = bounded(240, AT_LEAST_ONE)
     categories: list[str] | None = None
-    objects_per_scene: tuple[int, int] = (4, 6)
-    seed: int = 0
-    workers: int = 0
+    objects_per_scene: tuple[int, int] = bounded((4, 6), AT_LEAST_ONE)
+    seed: int = bounded(0, NON_NEGATIVE)
+    workers: int = bounded(0, NON_NEGATIVE)
 
 
 class SynthCatDataModule(PoseDataModule):

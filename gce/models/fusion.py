@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from gce.config.schema import AT_LEAST_ONE, DROPOUT, NON_NEGATIVE, bounded
 from gce.models.interfaces import Fusion
 
 
@@ -63,16 +64,16 @@ class GCEFusionConfig:
         dropout: Attention dropout.
     """
 
-    feature_dim: int = 256
-    semantic_dim: int | None = None
+    feature_dim: int = bounded(256, AT_LEAST_ONE)
+    semantic_dim: int | None = bounded(None, NON_NEGATIVE)
     use_geometry: bool | None = None
-    geometry_dim: int = 128
+    geometry_dim: int = bounded(128, AT_LEAST_ONE)
     geometry_encoder: dict[str, Any] = dataclasses.field(
         default_factory=lambda: {"name": "pointnet2_msg"}
     )
-    positional_dim: int = 64
-    num_heads: int = 4
-    dropout: float = 0.0
+    positional_dim: int = bounded(64, AT_LEAST_ONE)
+    num_heads: int = bounded(4, AT_LEAST_ONE)
+    dropout: float = bounded(0.0, DROPOUT)
 
     def __post_init__(self) -> None:
         self.geometry_encoder = _as_yaml_data(self.geometry_encoder)
@@ -194,7 +195,7 @@ class NoFusionConfig:
         feature_dim: Keypoint feature width C.
     """
 
-    feature_dim: int = 256
+    feature_dim: int = bounded(256, AT_LEAST_ONE)
 
 
 class NoFusion(Fusion):

@@ -25,6 +25,7 @@ from typing import Protocol
 import torch
 from torch import Tensor, nn
 
+from gce.config.schema import NON_NEGATIVE, bounded
 from gce.models.interfaces import Prior, PriorOutput
 
 
@@ -106,7 +107,7 @@ class PriorConfig:
             ignored by priors without semantics.
     """
 
-    semantic_dim: int = 384
+    semantic_dim: int = bounded(384, NON_NEGATIVE)
 
 
 class ShapePrior(Prior):

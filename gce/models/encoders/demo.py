@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, bounded
 from gce.errors import UserError
 from gce.models.encoders.dinov2 import TokenType, ViTTokenEncoder
 from gce.models.encoders.vit import TOKEN_TYPES, ViTArch, random_vit
@@ -50,11 +51,11 @@ class RandomViTDemo(ViTTokenEncoder):
         """
 
         token_type: TokenType = "prenorm"
-        embed_dim: int = 96
-        depth: int = 4
-        num_heads: int = 3
-        image_size: int = 224
-        seed: int = 0
+        embed_dim: int = bounded(96, AT_LEAST_ONE)
+        depth: int = bounded(4, AT_LEAST_ONE)
+        num_heads: int = bounded(3, AT_LEAST_ONE)
+        image_size: int = bounded(224, AT_LEAST_ONE)
+        seed: int = bounded(0, NON_NEGATIVE)
         frozen: bool = True
 
     pretrained = False
@@ -101,10 +102,10 @@ class SynthCatPartsOracle(ImageEncoder):
             token_type: Token type ``forward`` returns when the caller names none.
         """
 
-        num_parts: int = 32
-        dim: int = 64
-        patch_size: int = 14
-        seed: int = 0
+        num_parts: int = bounded(32, AT_LEAST_ONE)
+        dim: int = bounded(64, AT_LEAST_ONE)
+        patch_size: int = bounded(14, AT_LEAST_ONE)
+        seed: int = bounded(0, NON_NEGATIVE)
         token_type: TokenType = "prenorm"
 
     in_channels = 1

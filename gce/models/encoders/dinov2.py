@@ -34,6 +34,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from torch import Tensor
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, bounded
 from gce.errors import UserError
 from gce.models.encoders.vit import (
     DINOV2_ARCHS,
@@ -167,10 +168,10 @@ class DINOv2Encoder(ViTTokenEncoder):
         weights: str | None = None
         token_type: TokenType = "prenorm"
         frozen: bool = True
-        pretrain_image_size: int = 518
-        interpolate_offset: float = 0.1
+        pretrain_image_size: int = bounded(518, AT_LEAST_ONE)
+        interpolate_offset: float = bounded(0.1, NON_NEGATIVE)
         allow_random_init: bool = False
-        seed: int = 0
+        seed: int = bounded(0, NON_NEGATIVE)
 
     def __init__(self, config: Config) -> None:
         super().__init__(config)

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, bounded
 from gce.geometry.pointops import (
     FPS_TIE_RULES,
     DistanceTable,
@@ -303,22 +304,26 @@ class PointNet2MSG(PointEncoder):
                 equal outputs for equal weights.
         """
 
-        in_features: int = 0
-        npoints: tuple[int, ...] = (512, 256, 128, 64)
-        radii: tuple[tuple[float, ...], ...] = (
-            (0.01, 0.02),
-            (0.02, 0.04),
-            (0.04, 0.08),
-            (0.08, 0.16),
+        in_features: int = bounded(0, NON_NEGATIVE)
+        npoints: tuple[int, ...] = bounded((512, 256, 128, 64), AT_LEAST_ONE)
+        radii: tuple[tuple[float, ...], ...] = bounded(
+            ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16)), POSITIVE
         )
-        nsamples: tuple[tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
-        sa_mlps: tuple[tuple[tuple[int, ...], ...], ...] = (
-            ((16, 16, 32), (16, 16, 32)),
-            ((32, 32, 64), (32, 32, 64)),
-            ((64, 64, 128), (64, 64, 128)),
-            ((128, 128, 256), (128, 128, 256)),
+        nsamples: tuple[tuple[int, ...], ...] = bounded(
+            ((16, 32), (16, 32), (16, 32), (16, 32)), AT_LEAST_ONE
         )
-        fp_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (256, 256), (256, 256), (512, 512))
+        sa_mlps: tuple[tuple[tuple[int, ...], ...], ...] = bounded(
+            (
+                ((16, 16, 32), (16, 16, 32)),
+                ((32, 32, 64), (32, 32, 64)),
+                ((64, 64, 128), (64, 64, 128)),
+                ((128, 128, 256), (128, 128, 256)),
+            ),
+            AT_LEAST_ONE,
+        )
+        fp_mlps: tuple[tuple[int, ...], ...] = bounded(
+            ((128, 128), (256, 256), (256, 256), (512, 512)), AT_LEAST_ONE
+        )
         use_xyz: bool = True
         exclude_near_origin: bool = False
         fps_tie_rule: FpsTieRule = "kernel"
