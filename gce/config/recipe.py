@@ -21,7 +21,9 @@ Example:
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
+import io
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
@@ -116,6 +118,47 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def read_recipe_text(path: Path) -> str:
+    """Return a recipe file's text, refusing binary files and text that is not UTF-8.
+
+    A UTF-8 byte-order mark is accepted (some Windows editors write one).
+
+    Raises:
+        RecipeError: The file cannot be read, is binary, or is UTF-16 / another encoding.
+    """
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise RecipeError(
+            f"{path}: cannot read the recipe ({error.strerror or error}). Check the path and "
+            "its permissions."
+        ) from error
+    odd, even = data[1::2].count(0), data[::2].count(0)  # UTF-16 of ASCII: NULs on one side
+    utf16 = data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)) or (
+        len(data) >= 4 and min(odd, even) == 0 and max(odd, even) > len(data) // 4
+    )
+    if utf16:
+        raise RecipeError(
+            f"{path}: the recipe is UTF-16 text; gce reads recipes as UTF-8. Save it as UTF-8 "
+            f"(in the editor's encoding menu, or `iconv -f UTF-16 -t UTF-8 {path.name} > "
+            f"{path.stem}-utf8.yaml`)."
+        )
+    if b"\x00" in data:
+        raise RecipeError(
+            f"{path}: not a text file (it holds NUL bytes), so not a YAML recipe. Pass a recipe "
+            "such as recipes/synthcat.yaml."
+        )
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line = data[: error.start].count(b"\n") + 1
+        raise RecipeError(
+            f"{path}: line {line} is not UTF-8 text (byte 0x{data[error.start]:02x} at offset "
+            f"{error.start}); gce reads recipes as UTF-8. Save the file as UTF-8, or pass a YAML "
+            "recipe if this is some other file."
+        ) from error
+
+
 def _read_yaml(path: Path, included_from: Path | None) -> DictConfig:
     if not path.is_file():
         where = f" (named in 'extends:' of {included_from})" if included_from else ""
@@ -123,10 +166,14 @@ def _read_yaml(path: Path, included_from: Path | None) -> DictConfig:
             f"recipe file {path} not found{where}. Recipes ship in the repository's recipes/ "
             "folder; `extends:` paths are relative to the file that names them."
         )
+    text = read_recipe_text(path)
     try:
-        loaded = OmegaConf.load(path)
+        loaded = OmegaConf.load(io.StringIO(text))
     except (yaml.YAMLError, OmegaConfBaseException) as error:
-        raise RecipeError(f"{path}: not valid YAML: {error}") from error
+        raise RecipeError(
+            f"{path}: not valid YAML: {error}. Fix the line it names (recipes/*.yaml are "
+            "commented examples)."
+        ) from error
     if not isinstance(loaded, DictConfig):
         raise RecipeError(f"{path}: a recipe must be a mapping of sections, got a list.")
     return loaded
@@ -216,10 +263,20 @@ def apply_overrides(
                 f"override '{item}' is not of the form key=value or ~key (e.g. pose.epochs=5, "
                 "tracking.wandb=true, ~pose.fusion)."
             )
+        if any(not part.strip() for part in key.split(".")):
+            raise RecipeError(
+                f"override '{item}': the key '{key}' has an empty part; write dotted keys such "
+                "as pose.epochs=5."
+            )
         try:
             dotlist = OmegaConf.from_dotlist([item])
-        except OmegaConfBaseException as error:
-            raise RecipeError(f"cannot parse the override '{item}': {error}") from error
+        except (OmegaConfBaseException, yaml.YAMLError) as error:
+            detail = " ".join(str(error).split("\n")[:1]).strip()
+            raise RecipeError(
+                f"cannot parse the override '{item}' ({detail}): its value is read as YAML. "
+                "Close every bracket and quote ('pose.fusion={name: none}', "
+                "'trainer.devices=[0,1]'), and quote the whole argument for the shell."
+            ) from error
         _record_origins(dotlist, "", COMMAND_LINE, origins)
         config = cast(DictConfig, OmegaConf.merge(config, dotlist))
     return config

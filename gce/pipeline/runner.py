@@ -94,6 +94,8 @@ class Stage(ABC):
 
     name: ClassVar[str]
     consumes: ClassVar[tuple[str, ...]] = ()
+    requires: ClassVar[tuple[str, ...]] = ()
+    """Top-level recipe sections the stage cannot run without (checked before any stage)."""
 
     def __init__(self, loaded: LoadedRecipe) -> None:
         self.loaded = loaded
@@ -168,6 +170,40 @@ def run_name(loaded: LoadedRecipe) -> str:
     return os.environ.get(RUN_NAME_ENV) or naming.run_name(loaded.recipe.name, loaded.overrides)
 
 
+_MISSING_SECTION_HINTS = {
+    "data": "every stage reads a dataset: add one such as data: {name: synthcat, root: "
+    "data/synthcat}",
+    "pose": "add one (its image_encoder, point_encoder, prior and fusion) or drop pose from "
+    "'stages:'",
+}
+
+
+def check_runnable(loaded: LoadedRecipe, stages: Mapping[str, Stage]) -> None:
+    """Refuse a recipe whose stages lack the sections they read (:attr:`Stage.requires`).
+
+    A recipe validates with every section left out (each has defaults), but a stage cannot
+    train without a dataset, and the pose stage has no network to fall back on.
+
+    Raises:
+        RecipeError: Naming the recipe, each missing key and an example to copy.
+    """
+    recipe = loaded.recipe
+    problems = [] if recipe.stages else ["'stages:' is empty, so there is nothing to run"]
+    missing: dict[str, list[str]] = {}
+    for name, stage in stages.items():
+        for key in stage.requires:
+            if getattr(recipe, key, None) is None:
+                missing.setdefault(key, []).append(name)
+    for key, needing in missing.items():
+        hint = _MISSING_SECTION_HINTS.get(key, f"add a '{key}:' section")
+        problems.append(f"there is no '{key}:' section, which {', '.join(needing)} reads: {hint}")
+    if problems:
+        raise RecipeError(
+            f"{loaded.source}: the recipe cannot run: {'; '.join(problems)}. "
+            "recipes/synthcat.yaml is a complete recipe to start from (`extends:` it)."
+        )
+
+
 class Pipeline:
     """Runs a recipe's stages against the artifact store.
 
@@ -188,6 +224,7 @@ class Pipeline:
         self.store = ArtifactStore(
             recipe.paths.artifacts or self.runs_root / "artifacts", verify=verify
         )
+        check_runnable(loaded, {name: stage_class(name) for name in recipe.stages})
         data = recipe.data
         if data is not None:  # e.g. SynthCat generates itself before anything is hashed
             prepare = getattr(data.build_class(loaded.registry), "prepare", None)

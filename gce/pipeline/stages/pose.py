@@ -56,6 +56,7 @@ class PoseStage(Stage):
     """Train and test the pose network."""
 
     name = "pose"
+    requires = ("data", "pose")
 
     @property
     def consumes(self) -> tuple[str, ...]:  # type: ignore[override]

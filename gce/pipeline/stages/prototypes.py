@@ -29,6 +29,7 @@ class PrototypesStage(Stage):
 
     name = "prototypes"
     consumes = ("shape_stage1",)
+    requires = ("data",)
 
     def __init__(self, loaded: Any) -> None:
         super().__init__(loaded)

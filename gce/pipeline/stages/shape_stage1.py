@@ -30,6 +30,7 @@ class ShapeStage1Stage(Stage):
     """Train the stage-1 shape models and write their artifact and report."""
 
     name = "shape_stage1"
+    requires = ("data",)
 
     @property
     def section(self) -> ShapeStage1Config:

@@ -80,6 +80,7 @@ class ShapeStage2Stage(Stage):
 
     name = "shape_stage2"
     consumes = ("shape_stage1",)
+    requires = ("data",)
 
     @property
     def section(self) -> ShapeStage2Config:
