@@ -32,6 +32,7 @@ import numpy as np
 
 from gce import safe_pickle
 from gce.categories import HOUSECAT6D_CATEGORIES, HOUSECAT6D_SYMMETRIC, symmetric_ids
+from gce.data.label_arrays import integer_ids, label_entry, object_count
 from gce.data.models import dense_surface_samples, load_mesh
 from gce.data.reader import DatasetReader
 from gce.data.records import (
@@ -56,21 +57,48 @@ MODEL_DIR = "obj_models_small_size_final"
 def read_meta(path: Path) -> dict[int, tuple[int, str]]:
     """Parse a scene's ``meta.txt``: ``{instance_id: (class_id 1-based, model_id)}``.
 
-    Blank lines are ignored (a trailing newline adds no phantom object here).
+    Blank lines are ignored (a trailing newline adds no phantom object here), and so is a UTF-8
+    byte-order mark (some Windows editors write one; the text is unambiguous either way).
+
+    Raises:
+        DataError: The file is missing, not UTF-8 text, or a line is not ``<int> <int> <name>``.
     """
     if not path.is_file():
         raise layout_error(path, "the scene's object list (meta.txt)", "housecat6d")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line = data[: error.start].count(b"\n") + 1
+        raise DataError(
+            f"{path}:{line}: not UTF-8 text (byte 0x{data[error.start]:02x}). Save meta.txt as "
+            "UTF-8 (plain ASCII is enough: '<instance_id> <class_id> <category>-<name>' per "
+            "line), or run `gce data check` on the root to list every bad file."
+        ) from error
+    expected = "'<instance_id> <class_id> <category>-<name>' (two integers and a model name)"
     objects: dict[int, tuple[int, str]] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         tokens = line.split()
         if not tokens:
             continue
         if len(tokens) != 3 or tokens[2].count("-") < 1:
             raise DataError(
-                f"{path}:{number}: expected '<instance_id> <class_id> <category>-<name>', got "
-                f"{line!r}. Fix the line or run `gce data check`."
+                f"{path}:{number}: expected {expected}, got {line!r}. Fix the line or run "
+                "`gce data check`."
             )
-        objects[int(tokens[0])] = (int(tokens[1]), tokens[2])
+        try:
+            instance_id, class_id = int(tokens[0]), int(tokens[1])
+        except ValueError:
+            raise DataError(
+                f"{path}:{number}: expected {expected}, got {line!r}: the ids must be integers. "
+                "Fix the line or run `gce data check`."
+            ) from None
+        if instance_id in objects:
+            raise DataError(
+                f"{path}:{number}: instance id {instance_id} is listed twice; every object of a "
+                "scene needs its own id (the value of its pixels in instance/*.png)."
+            )
+        objects[instance_id] = (class_id, tokens[2])
     return objects
 
 
@@ -87,23 +115,6 @@ def read_intrinsics(path: Path) -> Intrinsics:
     intrinsics = Intrinsics.from_matrix(values.reshape(3, 3))
     check_intrinsics(intrinsics, str(path))
     return intrinsics
-
-
-def _entry(labels: dict, key: str, i: int, shape: tuple[int, ...], path: Path) -> np.ndarray:
-    """Object ``i`` of label array ``key`` as float32 of ``shape``.
-
-    Raises:
-        DataError: The entry does not hold ``prod(shape)`` numbers.
-    """
-    try:
-        value = np.asarray(labels[key][i], dtype=np.float32)
-        return value.reshape(shape)
-    except (TypeError, ValueError):
-        found = np.shape(labels[key][i])
-        raise DataError(
-            f"{path}: '{key}' of object {i} has shape {found}, expected {shape} (see "
-            "docs/datasets.md). Fix the label file, or run `gce data check` on the root."
-        ) from None
 
 
 class HouseCat6D(DatasetReader):
@@ -206,18 +217,14 @@ class HouseCat6D(DatasetReader):
         missing = [k for k in _LABEL_KEYS if k not in labels]
         if missing:
             raise DataError(f"{path}: label keys {missing} are missing (see docs/datasets.md).")
-        n = len(labels["instance_ids"])
-        if any(len(labels[k]) != n for k in _LABEL_KEYS):
-            lengths = {k: len(labels[k]) for k in _LABEL_KEYS}
-            raise DataError(
-                f"{path}: label arrays differ in length: {lengths}; every key holds one entry "
-                "per object. Re-generate the label file, or run `gce data check` on the root."
-            )
+        n = object_count(labels, _LABEL_KEYS, path)
+        instance_ids = integer_ids(labels, "instance_ids", path)
+        class_ids = integer_ids(labels, "class_ids", path)
         model_list = labels.get("model_list")
         meta = None if model_list is not None else self.meta(scene)
         instances = []
         for i in range(n):
-            instance_id = int(labels["instance_ids"][i])
+            instance_id = int(instance_ids[i])
             if model_list is not None:
                 model_id = str(model_list[i])
             elif meta is not None and instance_id in meta:
@@ -227,7 +234,7 @@ class HouseCat6D(DatasetReader):
                     f"{path}: instance {instance_id} has no model_list entry and is not in "
                     f"{scene / 'meta.txt'}."
                 )
-            class_id = int(labels["class_ids"][i])
+            class_id = int(class_ids[i])
             if not 1 <= class_id <= len(self.categories):
                 count = len(self.categories)
                 raise DataError(
@@ -239,10 +246,10 @@ class HouseCat6D(DatasetReader):
                 InstanceLabel(
                     mask_value=instance_id,
                     category=class_id - 1,
-                    bbox=as_bbox(_entry(labels, "bboxes", i, (4,), path)),
-                    rotation=_entry(labels, "rotations", i, (3, 3), path),
-                    translation=_entry(labels, "translations", i, (3,), path),
-                    size=_entry(labels, "gt_scales", i, (3,), path),
+                    bbox=as_bbox(label_entry(labels, "bboxes", i, (4,), path)),
+                    rotation=label_entry(labels, "rotations", i, (3, 3), path),
+                    translation=label_entry(labels, "translations", i, (3,), path),
+                    size=label_entry(labels, "gt_scales", i, (3,), path),
                     model_id=model_id,
                     gt_index=i,
                 )

@@ -55,6 +55,7 @@ import trimesh
 
 from gce import safe_pickle
 from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
+from gce.data.label_arrays import integer_ids, label_entry, object_count
 from gce.data.models import load_mesh
 from gce.data.reader import DatasetReader
 from gce.data.records import (
@@ -299,18 +300,20 @@ class NOCS(DatasetReader):
                 f"{path}: label keys {missing + ([] if size_key else ['sizes'])} are missing; "
                 "the frame was not preprocessed with the SPD/DPDN scripts (docs/datasets.md)."
             )
-        n = len(labels["instance_ids"])
+        n = object_count(labels, (*_LABEL_KEYS, "scales", size_key), path)
+        instance_ids = integer_ids(labels, "instance_ids", path)
+        class_ids = integer_ids(labels, "class_ids", path)
         label_frame = "spd" if split == "train" else self.mug_test_labels
         instances = []
         for i in range(n):
-            scale = float(np.asarray(labels["scales"][i]).reshape(-1)[0])
+            scale = float(label_entry(labels, "scales", i, (-1,), path)[0])
             inst = InstanceLabel(
-                mask_value=int(labels["instance_ids"][i]),
-                category=int(labels["class_ids"][i]) - 1,
-                bbox=as_bbox(np.asarray(labels["bboxes"][i]).reshape(4)),
-                rotation=np.asarray(labels["rotations"][i], dtype=np.float32).reshape(3, 3),
-                translation=np.asarray(labels["translations"][i], dtype=np.float32).reshape(3),
-                size=(scale * np.asarray(labels[size_key][i], dtype=np.float32)).reshape(3),
+                mask_value=int(instance_ids[i]),
+                category=int(class_ids[i]) - 1,
+                bbox=as_bbox(label_entry(labels, "bboxes", i, (4,), path)),
+                rotation=label_entry(labels, "rotations", i, (3, 3), path),
+                translation=label_entry(labels, "translations", i, (3,), path),
+                size=scale * label_entry(labels, size_key, i, (3,), path),
                 model_id=str(labels["model_list"][i]),
                 model_scale=scale,
                 gt_index=i,
