@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from gce.devices import resolve_device
 from gce.errors import UserError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".npy", ".tif", ".tiff")
@@ -207,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")
     if args.instances and args.category:
         raise UserError("--category goes with --mask; with --instances use --labels.")
+    device = resolve_device(args.device)
     labels = parse_labels(args.labels) if args.instances else {}
     K = read_intrinsics(args.intrinsics)
     frames = _frames(args)
@@ -214,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     from gce.commands.outputs import output_folder
 
     with output_folder(args.out, "predict", args.force) as out:
-        model = load_model(args.model, device=args.device, dinov2_weights=args.dinov2_weights)
+        model = load_model(args.model, device=device, dinov2_weights=args.dinov2_weights)
         names = [args.category] if args.mask else list(labels.values())
         for name in names:
             model.category_id(name, "--category" if args.mask else "--labels")

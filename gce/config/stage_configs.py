@@ -19,6 +19,7 @@ from gce.config.schema import (
     bounded,
     component_field,
 )
+from gce.devices import device_name_problem
 
 
 @dataclasses.dataclass
@@ -199,7 +200,7 @@ class PrototypesConfig:
     background: tuple[int, ...] = bounded((255, 255, 255), (0, 255))
     knn: int = bounded(200, AT_LEAST_ONE)
     normalise: Literal["none", "before", "after"] = "none"
-    device: str = "cpu"
+    device: str = dataclasses.field(default="cpu", metadata={"check": device_name_problem})
     views_per_batch: int = bounded(8, AT_LEAST_ONE)
     visualise: bool = True
 
