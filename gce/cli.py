@@ -14,11 +14,15 @@ Tests and notebooks call :func:`main` in-process: ``gce.cli.main(["plugins"])``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import errno
 import importlib
+import os
 import sys
 import traceback
 from collections.abc import Sequence
+from pathlib import Path
 
 from gce import __version__
 from gce.errors import UserError
@@ -136,6 +140,97 @@ def _unknown(name: str, choices: Sequence[str]) -> str:
     return f"unknown verb 'gce {name}'.{hint} `gce --help` lists the verbs."
 
 
+_DEBUG_HINT = " (`gce --debug ...` shows where it was raised.)"
+
+_ENVIRONMENT_ERRNOS = frozenset(
+    code
+    for code in (errno.ENOSPC, errno.EROFS, getattr(errno, "EDQUOT", None), errno.EMFILE)
+    if code is not None
+)
+
+
+def user_message(error: UserError) -> str:
+    """The message of a user error, without the traceback text a DataLoader worker adds.
+
+    torch re-raises an exception from a worker process as the same type whose message is
+    "Caught X in DataLoader worker process N. Original Traceback ...": the user needs only the
+    original message, its last line(s).
+    """
+    text = str(error)
+    if "Original Traceback" not in text:
+        return text
+    marker = f"{type(error).__name__}: "
+    return text[text.rindex(marker) + len(marker) :].strip() if marker in text else text
+
+
+def _user_paths(argv: Sequence[str]) -> list[Path]:
+    """Every path the command line names (arguments, ``--opt=value``, ``key=value`` values)."""
+    paths = []
+    for item in argv:
+        for candidate in (item, item.partition("=")[2]):
+            if (
+                candidate
+                and not candidate.startswith("-")
+                and ("/" in candidate or "." in candidate)
+            ):
+                paths.append(Path(candidate).absolute())
+    return paths
+
+
+def _within(path: Path, roots: Sequence[Path]) -> bool:
+    return any(path == root or path.is_relative_to(root) for root in roots)
+
+
+def input_error_message(error: BaseException, argv: Sequence[str]) -> str | None:
+    """Say what is wrong when an exception from torch, numpy or Lightning comes from the input.
+
+    The last line of defence: inputs are checked where they are read (and raise
+    :class:`~gce.errors.UserError` there); this classifies what slipped through by what was
+    raised and where: a :class:`UserError` a library re-raised as its cause, an
+    ``OSError`` on a path the command line names or one the environment causes (a full or
+    read-only disk), text that is not UTF-8, and memory exhaustion. Anything else is a bug.
+
+    Returns:
+        One paragraph, or None when the exception is an internal error.
+    """
+    seen: set[int] = set()
+    link: BaseException | None = error
+    while link is not None and id(link) not in seen:  # `raise X from user_error` in a library
+        seen.add(id(link))
+        if isinstance(link, UserError):
+            return user_message(link)
+        link = link.__cause__
+    if isinstance(error, OSError) and error.errno is not None:
+        filename = Path(error.filename).absolute() if error.filename else None
+        reason = error.strerror or str(error)
+        if error.errno in _ENVIRONMENT_ERRNOS:
+            where = f" writing {filename}" if filename else ""
+            return (
+                f"{reason}{where}: the machine, not the input, stopped this run. Free space, "
+                "raise the limit, or point the output (--out, paths.runs) at another disk."
+            )
+        if filename is not None and _within(filename, _user_paths(argv)):
+            return (
+                f"{filename}: {reason}. It is a path given on the command line or inside one: "
+                "check that it exists, is the kind of file or folder the option expects, and "
+                "that you may read (and, for outputs, write) it."
+            )
+    if isinstance(error, UnicodeDecodeError):
+        return (
+            f"an input file is not UTF-8 text ({error.reason} at byte {error.start}). Save text "
+            "inputs (recipes, meta.txt, intrinsics) as UTF-8, or check that the path names the "
+            "file you meant."
+        )
+    if isinstance(error, MemoryError) or type(error).__name__ == "OutOfMemoryError":
+        first = str(error).splitlines()[0] if str(error) else "no detail"
+        return (
+            f"out of memory ({type(error).__name__}: {first}). "
+            "Lower data.batch_size, data.eval_batch_size or data.num_points, or run on a device "
+            "with more memory."
+        )
+    return None
+
+
 def _print_error(message: str) -> None:
     sys.stderr.write(f"error: {message}\n")
 
@@ -155,18 +250,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as error:
         if debug:
             traceback.print_exc()
-        _print_error(str(error))
+        _print_error(user_message(error))
         return 2
     except SystemExit as exit_:  # argparse: --help (0) or a usage error (2)
         return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
     except KeyboardInterrupt:
         _print_error("interrupted.")
         return 130
-    except Exception:
+    except BrokenPipeError:  # `gce config r.yaml | head`: the reader left, nothing to report
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - flushed at exit, never read
+        return 141
+    except Exception as error:
+        message = input_error_message(error, args)
+        if message is not None:
+            if debug:
+                traceback.print_exc()
+            _print_error(message + _DEBUG_HINT)
+            return 2
         traceback.print_exc()
         _print_error(
             "internal error (a bug in gce or a plugin, not in your input). Please report it "
-            "with the traceback above."
+            "with the traceback above (`gce --debug ...` also shows the tracebacks of input "
+            "errors)."
         )
         return 1
 

@@ -29,10 +29,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as dt
+import errno
 import importlib
 import json
 import os
 import shlex
+import zipfile
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -41,6 +43,7 @@ from typing import Any, ClassVar
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
+from gce.outputs import WRITE_ERRNOS, write_failure
 from gce.pipeline import naming
 from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.manifest import DamagedArtifactError
@@ -291,15 +294,35 @@ class Pipeline:
             )
             raise error.with_fix(f"`{command} --force` rebuilds it") from None
 
-    def resumable_run(self, name: str) -> Path | None:
-        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``."""
+    def resumable_run(self, name: str, strict: bool = False) -> Path | None:
+        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``.
+
+        Args:
+            name: The stage.
+            strict: Refuse a candidate whose ``run.json`` is unreadable (``--resume``: which
+                run to continue must not be guessed) instead of passing over it.
+
+        Raises:
+            UserError: With ``strict``, a candidate's ``run.json`` is malformed.
+        """
         digest = self.artifact_hash(name)
         stage_dir = self.runs_root / self.loaded.recipe.name / name
         candidates = [*stage_dir.glob(f"*-{digest[:6]}"), *stage_dir.glob(f"*-{digest[:6]}-*")]
         for run_dir in sorted(candidates, key=_started, reverse=True):
             try:
                 record = json.loads((run_dir / RUN_RECORD).read_text())
-            except (OSError, ValueError):
+                if not isinstance(record, dict):
+                    raise ValueError(f"a JSON {type(record).__name__}, not an object")
+            except FileNotFoundError:
+                continue
+            except (OSError, ValueError) as error:
+                if strict:
+                    raise UserError(
+                        f"{run_dir / RUN_RECORD}: cannot read the run record ({error}); --resume "
+                        f"cannot tell whether {run_dir} is a run of this artifact to continue. "
+                        'Restore it ({"stage": ..., "hash": ..., "finished": false}), delete '
+                        "that run directory, or run without --resume to start the stage afresh."
+                    ) from error
                 continue
             if (
                 record.get("hash") == digest
@@ -339,8 +362,40 @@ class Pipeline:
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
         results = []
         for name in selected:
-            results.append(self._run_stage(name, force, resume, wait))
+            try:
+                results.append(self._run_stage(name, force, resume, wait))
+            except OSError as error:
+                failure = self._storage_failure(error, name)
+                if failure is None:
+                    raise
+                raise failure from error
         return results
+
+    def _storage_failure(self, error: OSError, stage: str) -> UserError | None:
+        """A failed write into the runs folder or the store as a user error, else None.
+
+        A read-only file system, a full disk or a missing permission under ``paths.runs`` /
+        ``paths.artifacts`` is where the recipe points, not a bug: the message names the
+        folder and how to point the recipe elsewhere.
+        """
+        if error.errno not in WRITE_ERRNOS:
+            return None
+        folders = [self.store.root, self.runs_root]
+        target = Path(error.filename).absolute() if error.filename else None
+        folder = next((f for f in folders if target and target.is_relative_to(f.absolute())), None)
+        if folder is None:
+            if target is not None or error.errno not in (errno.ENOSPC, errno.EROFS):
+                return None
+            folder = self.runs_root
+        key = "paths.artifacts" if folder == self.store.root and folder != self.runs_root else ""
+        key = key or "paths.runs"
+        source = self.loaded.source
+        fix = (
+            f"Stage '{stage}' wrote no artifact (finished stages are kept). Free space or choose "
+            f"a folder you can write to: `gce fit {source} {key}=/path/with/space`; `--resume` "
+            "continues from the last checkpoint if one was written"
+        )
+        return write_failure(error, folder, f"write the '{stage}' run ({key})", fix)
 
     def _run_stage(
         self, name: str, force: bool, resume: bool = False, wait: bool = True
@@ -368,9 +423,10 @@ class Pipeline:
     def _train_stage(self, name: str, digest: str, force: bool, resume: bool) -> StageResult:
         stage = self._stages[name]
         inputs = self.inputs(name)
-        run_dir = None if force else self.resumable_run(name)
+        run_dir = None if force else self.resumable_run(name, strict=resume)
         if run_dir is not None and resume:
             resume_from = run_dir / LAST_CHECKPOINT
+            check_checkpoint(resume_from)
             self.log(f"[{name}] resuming from {resume_from}")
             _keep_metrics_log(run_dir)
         else:
@@ -410,6 +466,31 @@ class Pipeline:
         _write_run_record(run_dir, name, digest, finished=True)
         self.log(f"[{name}] done: {artifact.path}")
         return StageResult(name, artifact, False, run_dir)
+
+
+def check_checkpoint(path: Path) -> None:
+    """Refuse a truncated or corrupt ``last.ckpt`` before Lightning tries to restore it.
+
+    torch writes checkpoints as zip archives, whose directory is at the end: a file cut short
+    (a full disk, a copy interrupted) has none, which opening the archive finds at once.
+
+    Raises:
+        UserError: Naming the checkpoint and how to continue without it.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (OSError, zipfile.BadZipFile) as error:
+        reason = str(error) or type(error).__name__
+    else:
+        if any(n.endswith("data.pkl") for n in names):
+            return
+        reason = "no data.pkl in the archive"
+    raise UserError(
+        f"{path}: the checkpoint to resume from is truncated or corrupt ({reason}). Delete it "
+        f"(or its run directory {path.parent.parent}) and run `--resume` again to continue an "
+        "older run or start the stage afresh, or run without --resume."
+    )
 
 
 def _new_run_dir(stage_dir: Path, digest: str) -> Path:
