@@ -1,7 +1,8 @@
 """The ``gce data check | show | stats`` sub-verbs (docs/datasets.md).
 
-- ``gce data check ROOT --format housecat6d|nocs``: validate a layout; print every kind of
-  problem with its count and a few example paths; exit 1 when anything is wrong.
+- ``gce data check ROOT --format housecat6d|nocs [--deep]``: validate a layout; print every
+  kind of problem with its count and example paths; exit 1 when anything is wrong. ``--deep``
+  also reads every frame once as training does (:mod:`gce.data.frame_check`).
 - ``gce data show ROOT [--format F] [--split test] [--index i] --out img.png``: draw the GT 3D
   boxes and axes of frame ``i`` on its RGB image.
 - ``gce data stats ROOT [--format F]``: frames, objects and instances per category and split.
@@ -12,6 +13,7 @@ Each sub-verb is an ``add_*_arguments(parser)`` / ``run_*(args) -> int`` pair fo
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import cv2
@@ -56,11 +58,40 @@ def _reader(args: argparse.Namespace) -> DatasetReader:
 def add_check_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``gce data check``."""
     _add_common(parser)
+    parser.add_argument(
+        "--deep",
+        action="store_true",
+        help="also read every frame once as training does (dtypes, sizes, intrinsics, mask ids "
+        "against labels, depth range) and list every problem with its file",
+    )
+    parser.add_argument(
+        "--split",
+        action="append",
+        choices=("train", "val", "test"),
+        help="with --deep: read only this split (repeatable; default: every split)",
+    )
+    parser.add_argument(
+        "--examples", type=int, default=3, help="files listed per kind of problem (default 3)"
+    )
 
 
 def run_check(args: argparse.Namespace) -> int:
-    """Validate the layout; 0 when clean, 1 when problems were found."""
-    report = _reader(args).check()
+    """Validate the layout (and with ``--deep`` every frame); 0 when clean, 1 on problems."""
+    if args.examples < 1:
+        raise UserError(f"--examples {args.examples}: must be >= 1.")
+    reader = _reader(args)
+    if args.deep:
+        from gce.data.frame_check import deep_check
+
+        def progress(split: str, done: int, total: int) -> None:
+            sys.stderr.write(f"\r  read {done}/{total} {split} frames")
+            if done == total:
+                sys.stderr.write("\n")
+
+        report = deep_check(reader, args.split, progress=progress, max_examples=args.examples)
+    else:
+        report = reader.check()
+        report.max_examples = args.examples
     checked = ", ".join(f"{n} {what}" for what, n in report.checked.items()) or "nothing"
     print(f"checked {args.root} as {args.format}: {checked}")
     if report.ok:

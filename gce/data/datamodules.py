@@ -297,9 +297,26 @@ class PoseDataModule(_BaseDataModule):
             self.datasets["val"] = self._dataset(cfg.val_split, train=False)
         if stage in (None, "test", "predict") and "test" not in self.datasets:
             self.datasets["test"] = self._dataset(cfg.test_split, train=False)
+        for name in ("val", "test"):
+            dataset = self.datasets.get(name)
+            if dataset is not None and len(dataset) == 0:
+                raise self._nothing_to_evaluate(dataset)
         for dataset in self.datasets.values():
             found = getattr(dataset, "index_skipped", [])
             self.skipped.extend(d for d in found if d not in self.skipped)
+
+    def _nothing_to_evaluate(self, dataset: Dataset) -> DataError:
+        """An evaluation split whose every instance was left out: say why, name the data."""
+        split = getattr(dataset, "split", "evaluation")
+        frames = len(getattr(dataset, "frames", []))
+        root, pixels = self.config.root, self.config.min_test_pixels
+        return DataError(
+            f"{root}: the {split} split has no object to evaluate: none of the instances of its "
+            f"{frames} frame(s) has more than data.min_test_pixels={pixels} pixels inside its "
+            "mask with depth > 0 (empty instance masks, masks whose ids the labels do not "
+            f"name, or zero depth). `gce data check {root} --deep` lists the frames; fix them, "
+            "or lower data.min_test_pixels."
+        )
 
     def _has_split(self, split: str) -> bool:
         return split in self.reader.splits and self.reader.frames_exist(split)

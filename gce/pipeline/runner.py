@@ -360,6 +360,9 @@ class Pipeline:
                     f"--stage {name}: the recipe's stages are {', '.join(self._stages)}."
                 )
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
+        to_run = [n for n in selected if force or self.artifact(n) is None]
+        if to_run:
+            self.check_data(to_run)
         results = []
         for name in selected:
             try:
@@ -370,6 +373,31 @@ class Pipeline:
                     raise
                 raise failure from error
         return results
+
+    def check_data(self, stages: Sequence[str]) -> None:
+        """Read the first frame of every scene of each split ``stages`` will read.
+
+        The shape stages read the training split; the pose stage also validates and tests.
+        A dataset plugin without a ``reader`` is not checked.
+
+        Raises:
+            DataError: A checked frame is unusable (see :func:`gce.data.frame_check.preflight`).
+        """
+        data = self.loaded.recipe.data
+        if data is None:
+            return
+        reader = getattr(data.build(self.loaded.registry), "reader", None)
+        if reader is None:
+            return
+        from gce.data.frame_check import preflight
+
+        config = data.config
+        splits = ["train"]
+        if "pose" in stages:
+            for key in ("val_split", "test_split"):
+                split = getattr(config, key, None)
+                splits += [split] if split else []
+        preflight(reader, splits, skip_bad=bool(getattr(config, "skip_bad", False)))
 
     def _storage_failure(self, error: OSError, stage: str) -> UserError | None:
         """A failed write into the runs folder or the store as a user error, else None.
