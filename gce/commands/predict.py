@@ -208,6 +208,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--mask needs --category CATEGORY (the masked object's class).")
     if args.instances and args.category:
         raise UserError("--category goes with --mask; with --instances use --labels.")
+    if args.seed < 0:
+        raise UserError(f"--seed {args.seed}: must be >= 0 (numpy seeds are non-negative).")
     device = resolve_device(args.device)
     labels = parse_labels(args.labels) if args.instances else {}
     K = read_intrinsics(args.intrinsics)

@@ -56,6 +56,30 @@ def check_devices(value: int | str | list[int]) -> str | None:
     return None
 
 
+PRECISIONS = (
+    "32-true",
+    "16-mixed",
+    "bf16-mixed",
+    "16-true",
+    "bf16-true",
+    "64-true",
+    "transformer-engine",
+    "transformer-engine-float16",
+    "32",
+    "16",
+    "bf16",
+    "64",
+)
+"""The precision strings Lightning's ``Trainer`` takes."""
+
+
+def check_precision(value: str) -> str | None:
+    """Return why ``trainer.precision`` is not a Lightning precision, or None."""
+    if value in PRECISIONS:
+        return None
+    return f"{value!r} is not a Lightning precision; use one of {', '.join(PRECISIONS[:6])}."
+
+
 def check_batch_limit(value: int | float | None) -> str | None:
     """Return why a ``limit_*_batches`` value is invalid: a count >= 0 or a fraction in [0, 1]."""
     if value is None or (isinstance(value, int) and value >= 0):
@@ -123,7 +147,7 @@ class TrainerConfig:
     )
     strategy: str = "auto"
     num_nodes: int = bounded(1, AT_LEAST_ONE)
-    precision: str = "32-true"
+    precision: str = dataclasses.field(default="32-true", metadata={"check": check_precision})
     sync_batchnorm: bool = False
     deterministic: bool = False
     log_every_n_steps: int = bounded(10, AT_LEAST_ONE)

@@ -15,9 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
 from gce.config.recipe import LoadedRecipe
+from gce.errors import RecipeError
 from gce.tasks.layer_sync import layer_sync_for
 from gce.tasks.resume import EpochSeed, InterruptReport
 from gce.tasks.tracking import make_loggers
@@ -124,7 +126,18 @@ def build_trainer(
         if plugin is not None:
             arguments["sync_batchnorm"] = False
             arguments["plugins"] = [*arguments.get("plugins", []), plugin]
-    return pl.Trainer(**arguments)
+    try:
+        return pl.Trainer(**arguments)
+    except (MisconfigurationException, ValueError) as error:
+        source = loaded.source
+        raise RecipeError(
+            f"{source}: Lightning {pl.__version__} does not accept the trainer settings "
+            f"(accelerator={config.accelerator!r}, devices={config.devices!r}, "
+            f"strategy={config.strategy!r}, precision={config.precision!r}, "
+            f"num_nodes={config.num_nodes}): {error} Change the recipe's trainer section or "
+            f"override it (e.g. trainer.accelerator=cpu trainer.devices=1); `gce config {source}` "
+            "prints the resolved values."
+        ) from error
 
 
 _FIND_UNUSED = ("ddp", "ddp_spawn", "ddp_fork", "ddp_notebook")

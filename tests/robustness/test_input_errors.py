@@ -78,6 +78,12 @@ def override_with_an_empty_key_part(s: Setup, tmp: Path, mp: pytest.MonkeyPatch)
     return Case(["config", str(_tiny(s, tmp)), item], [f"override '{item}'", "empty part"])
 
 
+def trainer_settings_lightning_refuses(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
+    recipe = _tiny(s, tmp)
+    expected = [f"{recipe}: Lightning", "does not accept the trainer settings", "'banana'"]
+    return Case(["fit", str(recipe), "trainer.accelerator=banana"], [*expected, "trainer."])
+
+
 def empty_recipe_under_fit(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
     path = tmp / "empty.yaml"
     path.write_text("")
@@ -162,6 +168,10 @@ def device_cuda_on_a_cpu_build(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> C
     mp.setattr(torch.version, "cuda", None)
     argv = [*_predict(s, tmp), "--device", "cuda"]
     return Case(argv, ["--device cuda", "a CPU-only build", "sees no CUDA GPU", "--device cpu"])
+
+
+def negative_seed(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
+    return Case([*_predict(s, tmp), "--seed", "-1"], ["--seed -1", "must be >= 0"])
 
 
 def device_banana(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
@@ -256,6 +266,7 @@ CASES: dict[str, Callable[[Setup, Path, pytest.MonkeyPatch], Case]] = {
         override_with_unbalanced_brace,
         override_with_an_empty_key_part,
         empty_recipe_under_fit,
+        trainer_settings_lightning_refuses,
         meta_txt_with_a_non_integer_id,
         meta_txt_in_latin1,
         label_with_scalar_class_ids,
@@ -267,6 +278,7 @@ CASES: dict[str, Callable[[Setup, Path, pytest.MonkeyPatch], Case]] = {
         depth_scale_nan,
         device_cuda_on_a_cpu_build,
         device_banana,
+        negative_seed,
         read_only_runs_folder,
         full_runs_folder,
         resume_from_a_truncated_last_ckpt,

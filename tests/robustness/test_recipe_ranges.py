@@ -50,6 +50,8 @@ OUT_OF_RANGE = [
     ("pose.val_every_n_epochs=0", "pose.val_every_n_epochs", "must be >= 1"),
     ("trainer.num_sanity_val_steps=-2", "trainer.num_sanity_val_steps", ">= 0 or -1"),
     ("seed=-1", "seed", "must be >= 0"),
+    ("trainer.precision=banana", "trainer.precision", "not a Lightning precision"),
+    ("prototypes.device=gpu0", "prototypes.device", "not a torch device name"),
 ]
 
 
