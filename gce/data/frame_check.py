@@ -46,7 +46,7 @@ def check_frame(
         report: Where problems are recorded, with the frame's file.
         deep: Also check what only shows in the pixels (depth range, mask ids).
     """
-    report.count(f"{record.split} frames")
+    report.count(f"{record.split} frames read")
     try:
         reader.load_labels(record)
     except UserError as error:
@@ -80,8 +80,8 @@ def _check_pixels(frame: LoadedFrame, report: CheckReport) -> None:
             record.depth_path,
             f"up to {deepest / 1000:.1f} m; depth images hold millimetres (indoor: < 20 m)",
         )
-    objects = record.gt or record.instances or []
-    if not objects:
+    objects = [inst for inst in record.instances or [] if inst.mask_value >= 0]
+    if not objects:  # the objects samples are built for: GT, or the detections at NOCS test
         return
     seen = [_pixels(frame, inst.mask_value) for inst in objects]
     if not any(count for count, _ in seen):
@@ -129,6 +129,9 @@ def deep_check(
     """
     report = reader.check()
     report.max_examples = max_examples
+    gaps = getattr(reader, "frames_without_segmentation", None)
+    for frame in gaps() if gaps is not None else []:
+        report.add("test frame without segmentation_results", frame, "left out of the test")
     for split in _splits(reader, splits):
         frames = reader.frames(split)
         for done, record in enumerate(frames, 1):

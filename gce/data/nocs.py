@@ -46,6 +46,7 @@ benchmark's own GT).
 
 from __future__ import annotations
 
+import contextlib
 import re
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -189,6 +190,23 @@ class NOCS(DatasetReader):
             raise layout_error(list_path, f"the {split} frame list", self.format)
         lines = [line.strip() for line in list_path.read_text().splitlines() if line.strip()]
         return [self._record(line, split) for line in lines]
+
+    def frames_without_segmentation(self) -> list[Path]:
+        """Test frames of the list file that have no ``segmentation_results`` pickle.
+
+        With ``test_masks="segmentation"`` the test frames are the pickles found, so a missing
+        pickle silently drops its frame from the test; ``gce data check --deep`` reports it.
+        Empty when the test does not use segmentation results or the files are absent.
+        """
+        list_path, seg_dir = self.list_path("test"), self.seg_dir()
+        if self.test_masks != "segmentation" or not list_path.is_file() or not seg_dir.is_dir():
+            return []
+        covered = set()
+        for path in seg_dir.glob("results_*.pkl"):
+            with contextlib.suppress(DataError):
+                covered.add(self._seg_frame(path))
+        listed = [line.strip() for line in list_path.read_text().splitlines() if line.strip()]
+        return [self.root / self.source / line for line in listed if line not in covered]
 
     def _seg_frame(self, path: Path) -> str:
         """The frame (relative to ``<source>/``) a segmentation pickle's name points at."""

@@ -48,7 +48,8 @@ def test_deep_check_of_a_clean_dataset_is_ok(
 ) -> None:
     assert main(["data", "check", str(root), "--deep"]) == 0
     out = capsys.readouterr().out
-    assert "OK: no problems found" in out and "6 train frames" in out and "3 test frames" in out
+    assert "OK: no problems found" in out
+    assert "6 train frames read" in out and "3 test frames read" in out
 
 
 def test_deep_check_reports_every_problem_with_its_file(
@@ -81,7 +82,23 @@ def test_deep_check_reads_only_the_splits_asked_for(
 ) -> None:
     _to_uint8(root / "test_scene1" / "depth" / "000001.png")
     assert main(["data", "check", str(root), "--deep", "--split", "train"]) == 0
-    assert "test frames" not in capsys.readouterr().out
+    assert "test frames read" not in capsys.readouterr().out
+
+
+def test_deep_check_finds_nocs_test_frames_without_segmentation_results(
+    nocs: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A missing results pickle silently dropped its frame from the test."""
+    root = tmp_path / "nocs"
+    shutil.copytree(nocs[0], root)
+    argv = ["data", "check", str(root), "--format", "nocs", "--deep"]
+    assert main(argv) == 0
+    assert "OK: no problems found" in capsys.readouterr().out
+    (root / "segmentation_results" / "REAL275" / "results_test_scene_1_0001.pkl").unlink()
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "test frame without segmentation_results" in out
+    assert f"{root / 'real' / 'test' / 'scene_1' / '0001'}: left out of the test" in out
 
 
 def test_8bit_depth_in_the_test_scenes_stops_fit_before_anything_trains(
