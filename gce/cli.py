@@ -3,10 +3,13 @@
 Each verb lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
 a verb's module is imported only when that verb runs, so ``gce --help`` stays fast.
 
-Exit codes: 0 success; 2 a user error (bad recipe, bad input file, unknown name: the message
-says what, where and how to fix it, with no traceback unless ``--debug``); 1 an internal
-error (a bug: the traceback is printed); 130 interrupted (``gce fit``: 130 on SIGINT, 143 on
-SIGTERM, resumable with ``--resume``; see docs/robustness.md).
+Exit codes: 0 success; 2 a user error (bad recipe, bad input file, unknown name, a full or
+read-only disk: the message says what, where and how to fix it, with no traceback unless
+``--debug``); 1 an internal error (a bug: the traceback is printed); 130 interrupted
+(``gce fit``: 130 on SIGINT, 143 on SIGTERM, resumable with ``--resume``); 141 the reader of
+the output went away (a closed pipe). :func:`input_error_message` is the last line of
+defence for exceptions of torch, numpy or Lightning that the input caused (see
+docs/robustness.md, "Input errors").
 
 Tests and notebooks call :func:`main` in-process: ``gce.cli.main(["plugins"])``.
 """
