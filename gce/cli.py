@@ -181,7 +181,11 @@ def _user_paths(argv: Sequence[str]) -> list[Path]:
 
 
 def _within(path: Path, roots: Sequence[Path]) -> bool:
-    return any(path == root or path.is_relative_to(root) for root in roots)
+    """Whether ``path`` is one of ``roots``, inside one, or a folder on the way to one."""
+    return any(
+        path.is_relative_to(root) or (root.is_relative_to(path) and path.parent != path)
+        for root in roots
+    )
 
 
 def input_error_message(error: BaseException, argv: Sequence[str]) -> str | None:

@@ -135,13 +135,13 @@ def out_names_an_existing_folder_for_a_file(s: Setup, tmp: Path, mp: pytest.Monk
     folder = tmp / "pictures"
     folder.mkdir()
     argv = [*_show(s.root, tmp)[:-1], str(folder)]
-    return Case(argv, [f"--out {folder} is an existing folder", f"{folder / 'frame.png'}"])
+    return Case(argv, [f"--out {folder} is a folder", "name a file"])
 
 
 def out_names_an_existing_file_for_a_folder(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
     path = tmp / "poses.json"
     path.write_text("{}")
-    expected = [f"--out {path} is an existing file", "name a folder"]
+    expected = [f"--out {path} is a file", "name a folder"]
     return Case(_predict(s, tmp, out=path), expected)
 
 
@@ -149,18 +149,18 @@ def out_inside_an_existing_file(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> 
     blocker = tmp / "notes.txt"
     blocker.write_text("x")
     argv = ["export", str(s.network), "--recipe", str(s.recipe), "--out", str(blocker / "m.pt")]
-    return Case(argv, [f"{blocker} is a file, so no folder can be created inside it"])
+    return Case(argv, [f"{blocker}: ", "given on the command line or inside one"])
 
 
 # ----------------------------------------------------------------------------- gce predict
 def depth_scale_zero(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
     argv = [*_predict(s, tmp), "--depth-scale", "0"]
-    return Case(argv, ["--depth-scale 0", "must be a positive number", "1000 for millimetres"])
+    return Case(argv, ["the depth scale must be a positive number", "1000 for millimetres"])
 
 
 def depth_scale_nan(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
     argv = [*_predict(s, tmp), "--depth-scale", "nan"]
-    return Case(argv, ["--depth-scale nan", "must be a positive number"])
+    return Case(argv, ["the depth scale must be a positive number", "got nan"])
 
 
 def device_cuda_on_a_cpu_build(s: Setup, tmp: Path, mp: pytest.MonkeyPatch) -> Case:
