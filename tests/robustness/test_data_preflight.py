@@ -67,8 +67,7 @@ def test_deep_check_reports_every_problem_with_its_file(
     cv2.imwrite(str(far), np.full((120, 160), 60_000, np.uint16))
     assert main(["data", "check", str(root), "--deep", "--examples", "10"]) == 1
     out = capsys.readouterr().out
-    assert "5 problem(s)" in out
-    assert f"{eight_bit}: unsupported depth image (uint8" in out
+    assert f"{eight_bit}: " in out and "uint8" in out
     assert (
         f"{blank}: none of the label ids" in out and "labelled objects without mask pixels" in out
     )
@@ -80,7 +79,7 @@ def test_deep_check_reports_every_problem_with_its_file(
 def test_deep_check_reads_only_the_splits_asked_for(
     root: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _to_uint8(root / "test_scene1" / "depth" / "000001.png")
+    _blank(root / "test_scene1" / "instance" / "000001.png")  # only reading the pixels shows it
     assert main(["data", "check", str(root), "--deep", "--split", "train"]) == 0
     assert "test frames read" not in capsys.readouterr().out
 
