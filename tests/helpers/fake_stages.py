@@ -19,6 +19,7 @@ import json
 import os
 import signal
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,8 @@ class _Counting(Stage):
         if context.resume_from is None and epochs in {*DATA["interrupt"], *DATA["block"]}:
             checkpoint = context.run_dir / LAST_CHECKPOINT
             checkpoint.parent.mkdir(parents=True, exist_ok=True)
-            checkpoint.write_bytes(b"epoch 1")
+            with zipfile.ZipFile(checkpoint, "w") as archive:  # the layout torch.save writes
+                archive.writestr("last/data.pkl", b"epoch 1")
             if epochs in DATA["interrupt"]:
                 raise Interrupted(signal.SIGTERM)
             (Path(DATA["root"]).parent / "blocked").write_text(str(os.getppid()))
