@@ -12,6 +12,7 @@ import dataclasses
 from typing import Literal
 
 from gce.config.components.difficulty import DifficultyConfig
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, PROBABILITY, bounded
 from gce.registry import PluginSpec
 
 
@@ -32,15 +33,24 @@ class SampleConfig:
         extra_channels: Extra per-frame maps to crop when the frame has them (``parts``).
     """
 
-    num_points: int = 1024
-    image_size: int = 224
-    model_points: int = 1024
+    num_points: int = bounded(1024, AT_LEAST_ONE)
+    image_size: int = bounded(224, AT_LEAST_ONE)
+    model_points: int = bounded(1024, NON_NEGATIVE)
     fill_depth: bool = True
     point_jitter: bool = True
-    crop_multiple: int = 40
-    crop_max: int = 440
+    crop_multiple: int = bounded(40, AT_LEAST_ONE)
+    crop_max: int = bounded(440, AT_LEAST_ONE)
     symmetric_canonical: bool = True
     extra_channels: tuple[str, ...] = ("parts",)
+
+
+def _check_jitter(value: tuple[float, ...]) -> str | None:
+    """Why ``color_jitter`` is not ColorJitter's (brightness, contrast, saturation, hue)."""
+    if len(value) != 4:
+        return f"{list(value)} has {len(value)} values; give brightness, contrast, saturation, hue."
+    if min(value) < 0 or value[3] > 0.5:
+        return f"{list(value)} is out of range: each value >= 0, and the hue (last) <= 0.5."
+    return None
 
 
 @dataclasses.dataclass
@@ -64,17 +74,19 @@ class AugmentConfig:
     """
 
     photometric: bool = True
-    color_jitter: tuple[float, ...] = (0.4, 0.4, 0.4, 0.3)
+    color_jitter: tuple[float, ...] = dataclasses.field(
+        default=(0.4, 0.4, 0.4, 0.3), metadata={"check": _check_jitter}
+    )
     hsv_boost: bool = True
-    sharpen_p: float = 0.2
-    motion_blur_p: float = 0.2
-    gaussian_blur_p: float = 0.2
+    sharpen_p: float = bounded(0.2, PROBABILITY)
+    motion_blur_p: float = bounded(0.2, PROBABILITY)
+    gaussian_blur_p: float = bounded(0.2, PROBABILITY)
     pixel_noise: bool = True
     geometric: bool = True
-    geometric_p: float = 1.0
-    rotation_deg: float = 20.0
-    scale_range: tuple[float, ...] = (0.8, 1.2)
-    shift: float = 0.02
+    geometric_p: float = bounded(1.0, PROBABILITY)
+    rotation_deg: float = bounded(20.0, (0, 180))
+    scale_range: tuple[float, ...] = bounded((0.8, 1.2), POSITIVE)
+    shift: float = bounded(0.02, NON_NEGATIVE)
 
     @classmethod
     def off(cls) -> AugmentConfig:
@@ -125,26 +137,26 @@ class DataConfig:
 
     root: str = "data/housecat6d"
     format: Literal["housecat6d", "nocs"] = "housecat6d"
-    batch_size: int = 36
-    eval_batch_size: int = 36
-    num_workers: int = 4
-    seed: int = 0
+    batch_size: int = bounded(36, AT_LEAST_ONE)
+    eval_batch_size: int = bounded(36, AT_LEAST_ONE)
+    num_workers: int = bounded(4, NON_NEGATIVE)
+    seed: int = bounded(0, NON_NEGATIVE)
     skip_bad: bool = False
-    num_points: int = 1024
-    image_size: int = 224
-    model_points: int = 1024
+    num_points: int = bounded(1024, AT_LEAST_ONE)
+    image_size: int = bounded(224, AT_LEAST_ONE)
+    model_points: int = bounded(1024, NON_NEGATIVE)
     fill_depth: bool = True
     point_jitter: bool = True
     extra_channels: tuple[str, ...] = ("parts",)
-    min_test_pixels: int = 16
-    frame_cache: int = 1
+    min_test_pixels: int = bounded(16, NON_NEGATIVE)
+    frame_cache: int = bounded(1, AT_LEAST_ONE)
     val_split: str | None = "val"
     test_split: str = "test"
     augment_train: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     augment_val: AugmentConfig = dataclasses.field(default_factory=AugmentConfig.off)
     source: Literal["real", "camera", "camera+real"] = "real"
-    mix: tuple[int, ...] = (30, 10)
-    batches_per_epoch: int = 4000
+    mix: tuple[int, ...] = bounded((30, 10), NON_NEGATIVE)
+    batches_per_epoch: int = bounded(4000, AT_LEAST_ONE)
     test_masks: Literal["segmentation", "gt"] = "segmentation"
     mug_frame: Literal["spd", "nocs"] = "spd"
     mug_test_labels: Literal["nocs", "spd"] = "nocs"
@@ -192,19 +204,19 @@ class SynthGenerateConfig:
             ``moderate``, ``hard``) and optional per-field overrides (``docs/synthcat.md``).
     """
 
-    scenes: int = 8
-    frames_per_scene: int = 8
-    instances_per_category: int = 4
-    heldout_per_category: int = 1
-    val_scenes: int = 1
-    val_heldout_per_category: int = 0
-    test_scenes: int = 2
-    width: int = 320
-    height: int = 240
+    scenes: int = bounded(8, NON_NEGATIVE)
+    frames_per_scene: int = bounded(8, AT_LEAST_ONE)
+    instances_per_category: int = bounded(4, AT_LEAST_ONE)
+    heldout_per_category: int = bounded(1, NON_NEGATIVE)
+    val_scenes: int = bounded(1, NON_NEGATIVE)
+    val_heldout_per_category: int = bounded(0, NON_NEGATIVE)
+    test_scenes: int = bounded(2, NON_NEGATIVE)
+    width: int = bounded(320, AT_LEAST_ONE)
+    height: int = bounded(240, AT_LEAST_ONE)
     categories: list[str] | None = None
-    objects_per_scene: tuple[int, int] = (4, 6)
-    seed: int = 0
-    workers: int = 0
+    objects_per_scene: tuple[int, int] = bounded((4, 6), AT_LEAST_ONE)
+    seed: int = bounded(0, NON_NEGATIVE)
+    workers: int = bounded(0, NON_NEGATIVE)
     difficulty: DifficultyConfig = dataclasses.field(default_factory=DifficultyConfig)
 
 
