@@ -76,6 +76,7 @@ PLAN: dict[str, tuple[str, str]] = {
     ),
     # docs/datasets.md
     "gce data check ROOT --format housecat6d": ("as_is", ""),
+    "gce data check ROOT --deep": ("as_is", ""),
     "gce data stats ROOT": ("as_is", ""),
     "gce data show ROOT --split test --index 0 --out gt.png": ("as_is", ""),
     # docs/experiments.md
