@@ -36,6 +36,10 @@ class NetworkConfig:
         pose_bottleneck: Pose/size head bottleneck width (256).
         image_projection_order: ``project_first`` (fewest FLOPs) or ``sample_first``
             (AG-Pose's order); equal outputs up to float rounding.
+        activation_checkpointing: Recompute the PointNet++ levels and the GAFA blocks in
+            backward instead of keeping their activations (less memory, more time; same
+            gradients and BatchNorm statistics, sampling indices kept): see
+            :mod:`gce.models.checkpointing`.
     """
 
     feature_dim: int = bounded(256, AT_LEAST_ONE)
@@ -55,6 +59,7 @@ class NetworkConfig:
     pose_hidden: int = bounded(512, AT_LEAST_ONE)
     pose_bottleneck: int = bounded(256, AT_LEAST_ONE)
     image_projection_order: Literal["project_first", "sample_first"] = "project_first"
+    activation_checkpointing: bool = False
 
     def __post_init__(self) -> None:
         check_ranges(self)

@@ -40,6 +40,7 @@ RECORD = "artifact.json"
 METRICS = "metrics.json"
 SWEEP_FILE = "sweep.json"
 MEAN = "mean"
+_BUILTIN = "(built-in)"
 DEFAULT_METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
 """The headline columns (paper Table 1), those present in the runs."""
 
@@ -59,6 +60,8 @@ class RunMetrics:
         iou: IoU variant.
         classes: Category names in table order.
         metrics: ``{metric: {"mean": pct, "per_class": {class: pct}}}`` (NaN where null).
+        plugins: ``group/name distribution version`` of every component the run used (from
+            its ``artifact.json``; empty for artifacts written before plugins were recorded).
     """
 
     path: Path
@@ -71,11 +74,18 @@ class RunMetrics:
     iou: str
     classes: tuple[str, ...]
     metrics: dict[str, dict[str, Any]]
+    plugins: tuple[str, ...] = ()
 
     def group_key(self) -> tuple[str, tuple[tuple[str, str], ...]]:
-        """Recipe and non-seed overrides: runs with equal keys differ only in seed."""
+        """Recipe, non-seed overrides and plugin versions: equal keys differ only in seed.
+
+        A run computed by another version of a third-party plugin is another configuration,
+        never a seed of the same one; it is labelled ``plugin=<component> <distribution>
+        <version>``.
+        """
         kept = tuple((k, v) for k, v in self.overrides.items() if k not in self.seed_keys)
-        return self.recipe, kept
+        plugins = tuple(("plugin", p) for p in self.plugins if not p.endswith(_BUILTIN))
+        return self.recipe, kept + plugins
 
     def value(self, metric: str, category: str) -> float:
         """The metric in percent for one category, or ``mean`` over categories."""
@@ -140,12 +150,26 @@ def read_run(
             iou=str(table["iou"]),
             classes=tuple(table["classes"]),
             metrics=dict(table["metrics"]),
+            plugins=_plugins(record.get("plugins") or []),
         )
     except (KeyError, TypeError, ValueError) as error:
         raise UserError(
             f"{path}: {RECORD} or {METRICS} lacks an expected field ({error}); it was not "
             "written by `gce fit` / `gce evaluate`."
         ) from None
+
+
+def _plugins(records: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """``group/name distribution version`` per recorded component (gce's own marked built-in)."""
+    out = []
+    for record in records:
+        text = f"{record['component']} {record['distribution']} {record['version']}"
+        if record.get("editable_source_sha256"):
+            text += f" src:{str(record['editable_source_sha256'])[:12]}"
+        if record["distribution"] == "gce":
+            text += f" {_BUILTIN}"
+        out.append(text)
+    return tuple(out)
 
 
 def _is_run(path: Path) -> bool:
@@ -293,9 +317,12 @@ def _label(
     for _, overrides in keys:
         for item in overrides:
             counts[item] = counts.get(item, 0) + 1
-    varying = [f"{k}={v}" for k, v in key[1] if counts[(k, v)] < len(keys)]
-    if short:  # a whole component node shows as its name (gce.pipeline.naming)
-        varying = [naming.override_label(item) for item in varying]
+    varying = [
+        # a whole component node shows as its name (gce.pipeline.naming); plugin versions as is
+        naming.override_label(f"{k}={v}") if short and k != "plugin" else f"{k}={v}"
+        for k, v in key[1]
+        if counts[(k, v)] < len(keys)
+    ]
     parts = ([Path(key[0]).stem] if len(recipes) > 1 else []) + varying
     return " ".join(parts) or Path(key[0]).stem or "run"
 
@@ -377,6 +404,14 @@ def header(comparison: Comparison) -> str:
     )
 
 
+ABSENT_NOTE = (
+    "A run's nan cell (a class predicted but absent from its test set) is left out of that "
+    "cell's mean over seeds; each run's own mean over categories follows the protocol, where "
+    "an absent class scores 0, as the NOCS reference evaluation does."
+)
+"""The caption under every comparison table: how absent classes enter the two means."""
+
+
 def to_markdown(comparison: Comparison) -> str:
     """Two Markdown tables: mean over categories per group, then every category per group."""
     names = comparison.metrics
@@ -393,6 +428,7 @@ def to_markdown(comparison: Comparison) -> str:
             cells = " | ".join(_cell(*group.stats[(row, m)]) for m in names)
             shown = f"**{row}**" if row == MEAN else row
             lines.append(f"| {group.label} | {shown} | {cells} |")
+    lines += ["", ABSENT_NOTE]
     return "\n".join(lines) + "\n"
 
 
@@ -427,13 +463,14 @@ def runs_csv(comparison: Comparison) -> str:
     """CSV of the individual runs behind the table (one row per run and category)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["run", "seed", "artifact", "category", *comparison.metrics])
+    writer.writerow(["run", "seed", "artifact", "plugins", "category", *comparison.metrics])
     for group in comparison.groups:
         for run in group.runs:
+            plugins = "; ".join(run.plugins)
             for row in comparison.rows:
                 values = [_number(run.value(m, row)) for m in comparison.metrics]
                 seed = "" if run.seed is None else run.seed
-                writer.writerow([group.label, seed, str(run.path), row, *values])
+                writer.writerow([group.label, seed, str(run.path), plugins, row, *values])
     return buffer.getvalue()
 
 
@@ -449,7 +486,9 @@ def rich_tables(comparison: Comparison) -> list[Any]:
     for group in comparison.groups:
         cells = [_cell(*group.stats[(MEAN, m)]) for m in comparison.metrics]
         overview.add_row(group.label, str(len(group.runs)), _seeds(group), *cells)
-    detail = Table(title="per category", title_justify="left")
+    detail = Table(
+        title="per category", title_justify="left", caption=ABSENT_NOTE, caption_justify="left"
+    )
     detail.add_column("run")
     detail.add_column("category")
     for name in comparison.metrics:
