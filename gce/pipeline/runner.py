@@ -38,7 +38,7 @@ import os
 import shlex
 import zipfile
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -414,21 +414,31 @@ class Pipeline:
                     f"--stage {name}: the recipe's stages are {', '.join(self._stages)}."
                 )
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
-        to_run = [n for n in selected if force or self.artifact(n) is None]
+        to_run = []
+        for name in selected:
+            with self._writing(name):  # hashing writes the store's fingerprint cache
+                if force or self.artifact(name) is None:
+                    to_run.append(name)
         for name in to_run:  # fail before stage 1 trains, not after stage 2
             self._stages[name].preflight()
         if to_run:
             self.check_data(to_run)
         results = []
         for name in selected:
-            try:
+            with self._writing(name):
                 results.append(self._run_stage(name, force, resume, wait))
-            except OSError as error:
-                failure = self._storage_failure(error, name)
-                if failure is None:
-                    raise
-                raise failure from error
         return results
+
+    @contextlib.contextmanager
+    def _writing(self, stage: str) -> Iterator[None]:
+        """Turn a failed write into the runs folder or the store into a user error."""
+        try:
+            yield
+        except OSError as error:
+            failure = self._storage_failure(error, stage)
+            if failure is None:
+                raise
+            raise failure from error
 
     def check_data(self, stages: Sequence[str]) -> None:
         """Read the first frame of every scene of each split ``stages`` will read.
@@ -471,8 +481,9 @@ class Pipeline:
             if target is not None or error.errno not in (errno.ENOSPC, errno.EROFS):
                 return None
             folder = self.runs_root
-        key = "paths.artifacts" if folder == self.store.root and folder != self.runs_root else ""
-        key = key or "paths.runs"
+        # the store lies under paths.runs unless the recipe sets paths.artifacts
+        own_store = self.loaded.recipe.paths.artifacts and folder == self.store.root
+        key = "paths.artifacts" if own_store and folder != self.runs_root else "paths.runs"
         source = self.loaded.source
         fix = (
             f"Stage '{stage}' wrote no artifact (finished stages are kept). Free space or choose "
