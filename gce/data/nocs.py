@@ -46,6 +46,7 @@ benchmark's own GT).
 
 from __future__ import annotations
 
+import contextlib
 import re
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -55,6 +56,7 @@ import trimesh
 
 from gce import safe_pickle
 from gce.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, symmetric_ids
+from gce.data.label_arrays import integer_ids, label_entry, object_count
 from gce.data.models import load_mesh
 from gce.data.reader import DatasetReader
 from gce.data.records import (
@@ -189,6 +191,23 @@ class NOCS(DatasetReader):
         lines = [line.strip() for line in list_path.read_text().splitlines() if line.strip()]
         return [self._record(line, split) for line in lines]
 
+    def frames_without_segmentation(self) -> list[Path]:
+        """Test frames of the list file that have no ``segmentation_results`` pickle.
+
+        With ``test_masks="segmentation"`` the test frames are the pickles found, so a missing
+        pickle silently drops its frame from the test; ``gce data check --deep`` reports it.
+        Empty when the test does not use segmentation results or the files are absent.
+        """
+        list_path, seg_dir = self.list_path("test"), self.seg_dir()
+        if self.test_masks != "segmentation" or not list_path.is_file() or not seg_dir.is_dir():
+            return []
+        covered = set()
+        for path in seg_dir.glob("results_*.pkl"):
+            with contextlib.suppress(DataError):
+                covered.add(self._seg_frame(path))
+        listed = [line.strip() for line in list_path.read_text().splitlines() if line.strip()]
+        return [self.root / self.source / line for line in listed if line not in covered]
+
     def _seg_frame(self, path: Path) -> str:
         """The frame (relative to ``<source>/``) a segmentation pickle's name points at."""
         match = re.fullmatch(r"results_(?:test|val)_(.+)_(\d{4})", path.stem)
@@ -299,18 +318,20 @@ class NOCS(DatasetReader):
                 f"{path}: label keys {missing + ([] if size_key else ['sizes'])} are missing; "
                 "the frame was not preprocessed with the SPD/DPDN scripts (docs/datasets.md)."
             )
-        n = len(labels["instance_ids"])
+        n = object_count(labels, (*_LABEL_KEYS, "scales", size_key), path)
+        instance_ids = integer_ids(labels, "instance_ids", path)
+        class_ids = integer_ids(labels, "class_ids", path)
         label_frame = "spd" if split == "train" else self.mug_test_labels
         instances = []
         for i in range(n):
-            scale = float(np.asarray(labels["scales"][i]).reshape(-1)[0])
+            scale = float(label_entry(labels, "scales", i, (-1,), path)[0])
             inst = InstanceLabel(
-                mask_value=int(labels["instance_ids"][i]),
-                category=int(labels["class_ids"][i]) - 1,
-                bbox=as_bbox(np.asarray(labels["bboxes"][i]).reshape(4)),
-                rotation=np.asarray(labels["rotations"][i], dtype=np.float32).reshape(3, 3),
-                translation=np.asarray(labels["translations"][i], dtype=np.float32).reshape(3),
-                size=(scale * np.asarray(labels[size_key][i], dtype=np.float32)).reshape(3),
+                mask_value=int(instance_ids[i]),
+                category=int(class_ids[i]) - 1,
+                bbox=as_bbox(label_entry(labels, "bboxes", i, (4,), path)),
+                rotation=label_entry(labels, "rotations", i, (3, 3), path),
+                translation=label_entry(labels, "translations", i, (3,), path),
+                size=scale * label_entry(labels, size_key, i, (3,), path),
                 model_id=str(labels["model_list"][i]),
                 model_scale=scale,
                 gt_index=i,

@@ -31,18 +31,21 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as dt
+import errno
 import importlib
 import json
 import os
 import shlex
+import zipfile
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
+from gce.outputs import WRITE_ERRNOS, write_failure
 from gce.pipeline import naming
 from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.manifest import DamagedArtifactError
@@ -104,6 +107,8 @@ class Stage(ABC):
 
     name: ClassVar[str]
     consumes: ClassVar[tuple[str, ...]] = ()
+    requires: ClassVar[tuple[str, ...]] = ()
+    """Top-level recipe sections the stage cannot run without (checked before any stage)."""
     code_version: ClassVar[int] = 1
     """gce's code / format version of this stage: bump it when gce changes what the stage
     computes (a loss, the sampling, the artifact's format), so stored artifacts of the old code
@@ -204,6 +209,40 @@ def run_name(loaded: LoadedRecipe) -> str:
     return os.environ.get(RUN_NAME_ENV) or naming.run_name(loaded.recipe.name, loaded.overrides)
 
 
+_MISSING_SECTION_HINTS = {
+    "data": "every stage reads a dataset: add one such as data: {name: synthcat, root: "
+    "data/synthcat}",
+    "pose": "add one (its image_encoder, point_encoder, prior and fusion) or drop pose from "
+    "'stages:'",
+}
+
+
+def check_runnable(loaded: LoadedRecipe, stages: Mapping[str, type[Stage]]) -> None:
+    """Refuse a recipe whose stages lack the sections they read (:attr:`Stage.requires`).
+
+    A recipe validates with every section left out (each has defaults), but a stage cannot
+    train without a dataset, and the pose stage has no network to fall back on.
+
+    Raises:
+        RecipeError: Naming the recipe, each missing key and an example to copy.
+    """
+    recipe = loaded.recipe
+    problems = [] if recipe.stages else ["'stages:' is empty, so there is nothing to run"]
+    missing: dict[str, list[str]] = {}
+    for name, stage in stages.items():
+        for key in stage.requires:
+            if getattr(recipe, key, None) is None:
+                missing.setdefault(key, []).append(name)
+    for key, needing in missing.items():
+        hint = _MISSING_SECTION_HINTS.get(key, f"add a '{key}:' section")
+        problems.append(f"there is no '{key}:' section, which {', '.join(needing)} reads: {hint}")
+    if problems:
+        raise RecipeError(
+            f"{loaded.source}: the recipe cannot run: {'; '.join(problems)}. "
+            "recipes/synthcat.yaml is a complete recipe to start from (`extends:` it)."
+        )
+
+
 class Pipeline:
     """Runs a recipe's stages against the artifact store.
 
@@ -224,6 +263,7 @@ class Pipeline:
         self.store = ArtifactStore(
             recipe.paths.artifacts or self.runs_root / "artifacts", verify=verify
         )
+        check_runnable(loaded, {name: stage_class(name) for name in recipe.stages})
         data = recipe.data
         if data is not None:  # e.g. SynthCat generates itself before anything is hashed
             prepare = getattr(data.build_class(loaded.registry), "prepare", None)
@@ -308,15 +348,35 @@ class Pipeline:
             )
             raise error.with_fix(f"`{command} --force` rebuilds it") from None
 
-    def resumable_run(self, name: str) -> Path | None:
-        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``."""
+    def resumable_run(self, name: str, strict: bool = False) -> Path | None:
+        """The newest unfinished run directory of stage ``name``'s artifact with a ``last.ckpt``.
+
+        Args:
+            name: The stage.
+            strict: Refuse a candidate whose ``run.json`` is unreadable (``--resume``: which
+                run to continue must not be guessed) instead of passing over it.
+
+        Raises:
+            UserError: With ``strict``, a candidate's ``run.json`` is malformed.
+        """
         digest = self.artifact_hash(name)
         stage_dir = self.runs_root / self.loaded.recipe.name / name
         candidates = [*stage_dir.glob(f"*-{digest[:6]}"), *stage_dir.glob(f"*-{digest[:6]}-*")]
         for run_dir in sorted(candidates, key=_started, reverse=True):
             try:
                 record = json.loads((run_dir / RUN_RECORD).read_text())
-            except (OSError, ValueError):
+                if not isinstance(record, dict):
+                    raise ValueError(f"a JSON {type(record).__name__}, not an object")
+            except FileNotFoundError:
+                continue
+            except (OSError, ValueError) as error:
+                if strict:
+                    raise UserError(
+                        f"{run_dir / RUN_RECORD}: cannot read the run record ({error}); --resume "
+                        f"cannot tell whether {run_dir} is a run of this artifact to continue. "
+                        'Restore it ({"stage": ..., "hash": ..., "finished": false}), delete '
+                        "that run directory, or run without --resume to start the stage afresh."
+                    ) from error
                 continue
             if (
                 record.get("hash") == digest
@@ -354,13 +414,83 @@ class Pipeline:
                     f"--stage {name}: the recipe's stages are {', '.join(self._stages)}."
                 )
         selected = [n for n in STAGE_NAMES if n in self._stages and (not only or n in only)]
-        for name in selected:  # fail before stage 1 trains, not after stage 2
-            if force or not self.store.has(name, self.artifact_hash(name)):
-                self._stages[name].preflight()
+        to_run = []
+        for name in selected:
+            with self._writing(name):  # hashing writes the store's fingerprint cache
+                if force or self.artifact(name) is None:
+                    to_run.append(name)
+        for name in to_run:  # fail before stage 1 trains, not after stage 2
+            self._stages[name].preflight()
+        if to_run:
+            self.check_data(to_run)
         results = []
         for name in selected:
-            results.append(self._run_stage(name, force, resume, wait))
+            with self._writing(name):
+                results.append(self._run_stage(name, force, resume, wait))
         return results
+
+    @contextlib.contextmanager
+    def _writing(self, stage: str) -> Iterator[None]:
+        """Turn a failed write into the runs folder or the store into a user error."""
+        try:
+            yield
+        except OSError as error:
+            failure = self._storage_failure(error, stage)
+            if failure is None:
+                raise
+            raise failure from error
+
+    def check_data(self, stages: Sequence[str]) -> None:
+        """Read the first frame of every scene of each split ``stages`` will read.
+
+        The shape stages read the training split; the pose stage also validates and tests.
+        A dataset plugin without a ``reader`` is not checked.
+
+        Raises:
+            DataError: A checked frame is unusable (see :func:`gce.data.frame_check.preflight`).
+        """
+        data = self.loaded.recipe.data
+        if data is None:
+            return
+        reader = getattr(data.build(self.loaded.registry), "reader", None)
+        if reader is None:
+            return
+        from gce.data.frame_check import preflight
+
+        config = data.config
+        splits = ["train"]
+        if "pose" in stages:
+            for key in ("val_split", "test_split"):
+                split = getattr(config, key, None)
+                splits += [split] if split else []
+        preflight(reader, splits, skip_bad=bool(getattr(config, "skip_bad", False)))
+
+    def _storage_failure(self, error: OSError, stage: str) -> UserError | None:
+        """A failed write into the runs folder or the store as a user error, else None.
+
+        A read-only file system, a full disk or a missing permission under ``paths.runs`` /
+        ``paths.artifacts`` is where the recipe points, not a bug: the message names the
+        folder and how to point the recipe elsewhere.
+        """
+        if error.errno not in WRITE_ERRNOS:
+            return None
+        folders = [self.store.root, self.runs_root]
+        target = Path(error.filename).absolute() if error.filename else None
+        folder = next((f for f in folders if target and target.is_relative_to(f.absolute())), None)
+        if folder is None:
+            if target is not None or error.errno not in (errno.ENOSPC, errno.EROFS):
+                return None
+            folder = self.runs_root
+        # the store lies under paths.runs unless the recipe sets paths.artifacts
+        own_store = self.loaded.recipe.paths.artifacts and folder == self.store.root
+        key = "paths.artifacts" if own_store and folder != self.runs_root else "paths.runs"
+        source = self.loaded.source
+        fix = (
+            f"Stage '{stage}' wrote no artifact (finished stages are kept). Free space or choose "
+            f"a folder you can write to: `gce fit {source} {key}=/path/with/space`; `--resume` "
+            "continues from the last checkpoint if one was written"
+        )
+        return write_failure(error, folder, f"write the '{stage}' run ({key})", fix)
 
     def _run_stage(
         self, name: str, force: bool, resume: bool = False, wait: bool = True
@@ -388,9 +518,10 @@ class Pipeline:
     def _train_stage(self, name: str, digest: str, force: bool, resume: bool) -> StageResult:
         stage = self._stages[name]
         inputs = self.inputs(name)
-        run_dir = None if force else self.resumable_run(name)
+        run_dir = None if force else self.resumable_run(name, strict=resume)
         if run_dir is not None and resume:
             resume_from = run_dir / LAST_CHECKPOINT
+            check_checkpoint(resume_from)
             self.log(f"[{name}] resuming from {resume_from}")
             _keep_metrics_log(run_dir)
         else:
@@ -432,6 +563,31 @@ class Pipeline:
         _write_run_record(run_dir, name, digest, finished=True)
         self.log(f"[{name}] done: {artifact.path}")
         return StageResult(name, artifact, False, run_dir)
+
+
+def check_checkpoint(path: Path) -> None:
+    """Refuse a truncated or corrupt ``last.ckpt`` before Lightning tries to restore it.
+
+    torch writes checkpoints as zip archives, whose directory is at the end: a file cut short
+    (a full disk, a copy interrupted) has none, which opening the archive finds at once.
+
+    Raises:
+        UserError: Naming the checkpoint and how to continue without it.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (OSError, zipfile.BadZipFile) as error:
+        reason = str(error) or type(error).__name__
+    else:
+        if any(n.endswith("data.pkl") for n in names):
+            return
+        reason = "no data.pkl in the archive"
+    raise UserError(
+        f"{path}: the checkpoint to resume from is truncated or corrupt ({reason}). Delete it "
+        f"(or its run directory {path.parent.parent}) and run `--resume` again to continue an "
+        "older run or start the stage afresh, or run without --resume."
+    )
 
 
 def _new_run_dir(stage_dir: Path, digest: str) -> Path:

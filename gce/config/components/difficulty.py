@@ -24,7 +24,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from gce.config.schema import NON_NEGATIVE, POSITIVE, PROBABILITY, Range, bounded
 from gce.errors import UserError
+
+OPEN_FRACTION = Range(0, 1, low_open=True, high_open=True)
+"""``in (0, 1)``: a cut fraction (0 cuts nothing, 1 pushes the object out of the image)."""
 
 
 @dataclass(frozen=True)
@@ -156,14 +160,14 @@ class DifficultyConfig:
     """
 
     preset: str = "clean"
-    occluders: tuple[int, int] | None = None
-    occluder_height: tuple[float, float] | None = None
-    occluder_width: tuple[float, float] | None = None
-    truncation: float | None = None
-    truncation_cut: tuple[float, float] | None = None
+    occluders: tuple[int, int] | None = bounded(None, NON_NEGATIVE)
+    occluder_height: tuple[float, float] | None = bounded(None, POSITIVE)
+    occluder_width: tuple[float, float] | None = bounded(None, POSITIVE)
+    truncation: float | None = bounded(None, PROBABILITY)
+    truncation_cut: tuple[float, float] | None = bounded(None, OPEN_FRACTION)
     transparent: list[str] | None = None
-    transparent_depth_missing: float | None = None
-    noise_scale: float | None = None
+    transparent_depth_missing: float | None = bounded(None, PROBABILITY)
+    noise_scale: float | None = bounded(None, NON_NEGATIVE)
 
     def resolve(self) -> Difficulty:
         """The preset with the overrides applied."""

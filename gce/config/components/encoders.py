@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal
 
+from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, bounded
 from gce.registry import PLUGIN_API_VERSION, PluginSpec, Width
 
 Layout = Literal["channels_last", "conv2d"]
@@ -52,22 +53,26 @@ class PointNet2MSGConfig:
             equal outputs for equal weights.
     """
 
-    in_features: int = 0
-    npoints: tuple[int, ...] = (512, 256, 128, 64)
-    radii: tuple[tuple[float, ...], ...] = (
-        (0.01, 0.02),
-        (0.02, 0.04),
-        (0.04, 0.08),
-        (0.08, 0.16),
+    in_features: int = bounded(0, NON_NEGATIVE)
+    npoints: tuple[int, ...] = bounded((512, 256, 128, 64), AT_LEAST_ONE)
+    radii: tuple[tuple[float, ...], ...] = bounded(
+        ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16)), POSITIVE
     )
-    nsamples: tuple[tuple[int, ...], ...] = ((16, 32), (16, 32), (16, 32), (16, 32))
-    sa_mlps: tuple[tuple[tuple[int, ...], ...], ...] = (
-        ((16, 16, 32), (16, 16, 32)),
-        ((32, 32, 64), (32, 32, 64)),
-        ((64, 64, 128), (64, 64, 128)),
-        ((128, 128, 256), (128, 128, 256)),
+    nsamples: tuple[tuple[int, ...], ...] = bounded(
+        ((16, 32), (16, 32), (16, 32), (16, 32)), AT_LEAST_ONE
     )
-    fp_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (256, 256), (256, 256), (512, 512))
+    sa_mlps: tuple[tuple[tuple[int, ...], ...], ...] = bounded(
+        (
+            ((16, 16, 32), (16, 16, 32)),
+            ((32, 32, 64), (32, 32, 64)),
+            ((64, 64, 128), (64, 64, 128)),
+            ((128, 128, 256), (128, 128, 256)),
+        ),
+        AT_LEAST_ONE,
+    )
+    fp_mlps: tuple[tuple[int, ...], ...] = bounded(
+        ((128, 128), (256, 256), (256, 256), (512, 512)), AT_LEAST_ONE
+    )
     use_xyz: bool = True
     exclude_near_origin: bool = False
     fps_tie_rule: FpsTieRule = "kernel"
@@ -146,10 +151,10 @@ class DINOv2Config:
     weights: str | None = None
     token_type: TokenType = "prenorm"
     frozen: bool = True
-    pretrain_image_size: int = 518
-    interpolate_offset: float = 0.1
+    pretrain_image_size: int = bounded(518, AT_LEAST_ONE)
+    interpolate_offset: float = bounded(0.1, NON_NEGATIVE)
     allow_random_init: bool = False
-    seed: int = 0
+    seed: int = bounded(0, NON_NEGATIVE)
 
 
 @dataclasses.dataclass
@@ -169,11 +174,11 @@ class RandomViTDemoConfig:
     """
 
     token_type: TokenType = "prenorm"
-    embed_dim: int = 96
-    depth: int = 4
-    num_heads: int = 3
-    image_size: int = 224
-    seed: int = 0
+    embed_dim: int = bounded(96, AT_LEAST_ONE)
+    depth: int = bounded(4, AT_LEAST_ONE)
+    num_heads: int = bounded(3, AT_LEAST_ONE)
+    image_size: int = bounded(224, AT_LEAST_ONE)
+    seed: int = bounded(0, NON_NEGATIVE)
     frozen: bool = True
 
 
@@ -189,10 +194,10 @@ class SynthCatPartsConfig:
         token_type: Token type ``forward`` returns when the caller names none.
     """
 
-    num_parts: int = 32
-    dim: int = 64
-    patch_size: int = 14
-    seed: int = 0
+    num_parts: int = bounded(32, AT_LEAST_ONE)
+    dim: int = bounded(64, AT_LEAST_ONE)
+    patch_size: int = bounded(14, AT_LEAST_ONE)
+    seed: int = bounded(0, NON_NEGATIVE)
     token_type: TokenType = "prenorm"
 
 

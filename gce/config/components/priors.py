@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from gce.config.schema import NON_NEGATIVE, bounded
 from gce.registry import PLUGIN_API_VERSION, PluginSpec, Width
 
 _API = f">={PLUGIN_API_VERSION.split('.')[0]}"
@@ -23,7 +24,7 @@ class PriorConfig:
             ignored by priors without semantics.
     """
 
-    semantic_dim: int = 384
+    semantic_dim: int = bounded(384, NON_NEGATIVE)
 
 
 def _prior(
