@@ -26,6 +26,7 @@ from gce.config import recipe as recipe_module
 from gce.metrics.results_io import write_result
 from gce.metrics.synthetic import make_results
 from gce.registry import GROUPS, Registry, _installed_entries
+from helpers.cli_errors import assert_input_error
 from helpers.tiny_recipes import TINY_POSE
 
 FRAME = "test_scene1/000000"
@@ -431,14 +432,7 @@ def test_bad_input_exits_2_with_one_paragraph_naming_what_and_how(
     if case == "plugin_raising_in_init":
         request.getfixturevalue("flaky_registry")
     argv, expected = CASES[case](setup, tmp_path)
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert err.count("error: ") == 1
-    message = err[err.index("error: ") :]
-    for text in expected:
-        assert text in message, f"{text!r} not in {message!r}"
+    assert_input_error(capsys, argv, expected)
     assert not (tmp_path / "out").exists() and not (tmp_path / "m.pt").exists()
     assert not list(tmp_path.glob("runs/artifacts/*/*"))
 

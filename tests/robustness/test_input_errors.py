@@ -25,6 +25,7 @@ from gce.cli import main
 from gce.errors import DataError
 from gce.pipeline.runner import RUN_RECORD
 from helpers import fake_stages
+from helpers.cli_errors import assert_input_error
 from helpers.tiny_recipes import TINY_POSE
 
 __all__ = ["setup"]  # the module-scoped fixture of test_bad_input: a tiny model file
@@ -306,14 +307,7 @@ def test_input_error_exits_2_naming_what_where_and_how(
     if case in FAKE_PLUGIN_CASES:
         request.getfixturevalue("fake_registry")
     argv, expected = CASES[case](setup, tmp_path, monkeypatch)
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert err.count("error: ") == 1
-    message = err[err.index("error: ") :]
-    for text in expected:
-        assert text in message, f"{text!r} not in {message!r}"
+    assert_input_error(capsys, argv, expected)
     assert not (tmp_path / "out").exists() and not (tmp_path / "m.pt").exists()
     assert not list(tmp_path.glob("runs/artifacts/pose/*"))
 
