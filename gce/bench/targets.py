@@ -1,7 +1,8 @@
 """The performance targets of docs/performance.md, judged on a ``gce bench`` report.
 
-- pose inference without the image encoder at batch 8 reaches >= 50 % of the FLOP-limited rate
-  (achieved GFLOP/s over the machine's practical matmul GFLOP/s);
+- pose inference without the image encoder at batch 8 takes <= 180 ms per object at no more
+  than the 9.1 GFLOP per object the goal was set at (0.6 of the FLOP-limited rate of the
+  84.3 GFLOP/s measured then; the achieved fraction of this run's limit is in the note);
 - the DataModule delivers >= 2x the samples/s a batch-36 training step consumes (its best
   worker setting against forward + loss + backward + optimizer, both on the report's clock:
   on the CPU clock only the in-process loader has a CPU-time rate, a lower bound of what two
@@ -12,14 +13,20 @@
   full-resolution projection, docs/reference-behaviour.md#parameter-counts-and-flops).
 
 They are stated for the 2-core CPU at the paper configuration; other configurations
-are judged the same way and say so. A target whose measure is missing or failed, or (quick
-runs) was measured at other sizes, is ``met: null``.
+are judged the same way and say so, except the inference time, which is judged at the paper
+configuration only (its FLOP ceiling is that configuration's). A target whose measure is
+missing or failed, or (quick runs) was measured at other sizes, is ``met: null``.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+INFERENCE_MS_PER_OBJECT = 180.0
+"""Inference goal without the image encoder, batch 8: 9.1 GFLOP at 0.6 of 84.3 GFLOP/s."""
+INFERENCE_GFLOP_CEILING = 9.1
+"""GFLOP per object the inference goal allows: the count it was set at (time must not be bought
+with extra FLOPs)."""
 AGPOSE_TRAINABLE_PARAMETERS = 11.4e6
 """AG-Pose (DINOv2, HouseCat6D) trainable parameters (see the module docstring)."""
 AGPOSE_GFLOP_PER_OBJECT = 27.0
@@ -44,16 +51,19 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
 
     bare = _find(report.get("inference"), batch=8, with_image_encoder=False)
-    ratio = bare["ratio_to_limit"] if bare else None
+    ms = bare["ms_per_object"] if bare else None
+    flops_ok = bare is not None and bare["gflop_per_object"] <= INFERENCE_GFLOP_CEILING
     rows.append(
         _target(
-            "inference w/o image encoder, batch 8: achieved / FLOP limit",
-            ">= 0.50",
-            ratio,
-            None if ratio is None else ratio >= 0.5,
+            "inference w/o image encoder, batch 8 (ms per object)",
+            f"<= {INFERENCE_MS_PER_OBJECT:.0f}",
+            ms,
+            None if ms is None or quick or scope else ms <= INFERENCE_MS_PER_OBJECT and flops_ok,
             (
-                f"{bare['achieved_gflops']:.1f} of {bare['achieved_gflops'] / ratio:.1f} GFLOP/s"
-                f"{scope}; best run {bare['ratio_to_limit_best_run']:.2f}"
+                f"{bare['gflop_per_object']:.2f} GFLOP per object (ceiling "
+                f"{INFERENCE_GFLOP_CEILING}); {bare['ratio_to_limit']:.2f} of the FLOP limit "
+                f"{bare['achieved_gflops'] / bare['ratio_to_limit']:.1f} GFLOP/s (goal 0.6), "
+                f"best run {bare['ratio_to_limit_best_run']:.2f}{scope}"
                 if bare
                 else "not measured"
             ),

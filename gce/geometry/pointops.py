@@ -46,6 +46,7 @@ from __future__ import annotations
 import functools
 from typing import Literal, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -61,11 +62,13 @@ __all__ = [
     "fps_kernel_order",
     "fps_kernel_threads",
     "group_points",
+    "interpolate_three",
     "knn",
     "pairwise_sq_dist",
     "smallest_k",
     "three_nn",
     "three_nn_interpolate",
+    "three_nn_weights",
 ]
 
 _FPS_INIT = 1e10
@@ -260,7 +263,6 @@ def _fps(
         xt = xt.index_select(2, order)
         start_index = int(_kernel_order(n, "cpu")[1][start_index])  # no device sync
     xt = xt.contiguous()
-    diff = torch.empty_like(xt)
     running = torch.full((batch, 1, n), _FPS_INIT, dtype=xt.dtype, device=xt.device)
     if exclude_near_origin:
         sq = xt * xt
@@ -270,10 +272,23 @@ def _fps(
         # all are excluded every pick is point 0 (first in both orders), as in the kernel.
         running.masked_fill_(magnitude.double() <= _NEAR_ORIGIN, -1.0)
     sq_dist = xt.new_empty(batch, npoint, n) if keep_sq_dist else None
+    steps = _fps_steps_numpy if xt.device.type == "cpu" and xt.dtype == torch.float32 else None
+    idx = (steps or _fps_steps_torch)(xt, running, npoint, start_index, sq_dist)
+    if order is not None:
+        idx = order[idx]
+    return idx, None if sq_dist is None else DistanceTable(sq_dist, order)
+
+
+def _fps_steps_torch(
+    xt: Tensor, running: Tensor, npoint: int, start_index: int, sq_dist: Tensor | None
+) -> Tensor:
+    """The FPS loop of :func:`_fps` in torch operators, on any device (see the NumPy loop)."""
+    batch, _, n = xt.shape
+    diff = torch.empty_like(xt)
     d = xt.new_empty(batch, 1, n)
     last = torch.full((batch, 1, 1), start_index, dtype=torch.long, device=xt.device)
     picks = [last]
-    steps = npoint if keep_sq_dist else npoint - 1
+    steps = npoint if sq_dist is not None else npoint - 1
     for j in range(steps):
         centre = torch.take_along_dim(xt, last, dim=2)  # (B, 3, 1)
         torch.sub(xt, centre, out=diff).square_()
@@ -285,10 +300,52 @@ def _fps(
         torch.minimum(running, d, out=running)
         last = running.argmax(dim=2, keepdim=True)
         picks.append(last)
-    idx = torch.cat(picks, dim=1).view(batch, npoint)
-    if order is not None:
-        idx = order[idx]
-    return idx, None if sq_dist is None else DistanceTable(sq_dist, order)
+    return torch.cat(picks, dim=1).view(batch, npoint)
+
+
+def _fps_steps_numpy(
+    xt: Tensor, running: Tensor, npoint: int, start_index: int, sq_dist: Tensor | None
+) -> Tensor:
+    """The FPS loop of :func:`_fps` on CPU float32 tensors, in NumPy.
+
+    The same float32 operations in the same order (``(dx² + dy²) + dz²``, running minimum,
+    first maximum), so the picks and the table are bitwise those of the torch loop; a NumPy call
+    on a (B, N) array costs about a fifth of a torch operator's dispatch, and FPS is ~7 such
+    operations per sample, sequentially (docs/performance.md#fps-on-the-cpu).
+
+    Args:
+        xt: ``(B, 3, N)`` contiguous points (already in the tie rule's column order).
+        running: ``(B, 1, N)`` initial running minima (-1 marks excluded points); consumed.
+        npoint: Samples to pick.
+        start_index: Column of the first pick.
+        sq_dist: ``(B, npoint, N)`` table to fill, or ``None``.
+
+    Returns:
+        ``(B, npoint)`` int64 picked columns.
+    """
+    x = xt.numpy()
+    batch, _, n = x.shape
+    rows = np.arange(batch)
+    best = running.numpy()[:, 0]  # (B, N) view; updated in place
+    table = None if sq_dist is None else sq_dist.numpy()
+    diff = np.empty((batch, 3, n), dtype=np.float32)
+    d = np.empty((batch, n), dtype=np.float32)
+    picks = np.empty((batch, npoint), dtype=np.int64)
+    last = np.full(batch, start_index, dtype=np.int64)
+    picks[:, 0] = last
+    steps = npoint if table is not None else npoint - 1
+    for j in range(steps):
+        np.subtract(x, x[rows, :, last][:, :, None], out=diff)
+        np.square(diff, out=diff)
+        out = d if table is None else table[:, j]
+        np.add(diff[:, 0], diff[:, 1], out=out)
+        np.add(out, diff[:, 2], out=out)
+        if j == npoint - 1:
+            break
+        np.minimum(best, out, out=best)
+        last = best.argmax(axis=1)
+        picks[:, j + 1] = last
+    return torch.from_numpy(picks)
 
 
 def farthest_point_sample(
@@ -571,11 +628,46 @@ def three_nn_interpolate(
             f"known_features must be (B, m, C) with (B, m) = {tuple(known.shape[:2])}, got "
             f"{tuple(known_features.shape)}"
         )
+    weight, idx = three_nn_weights(unknown, known, sq_dist)
+    return interpolate_three(known_features, weight, idx)
+
+
+def three_nn_weights(
+    unknown: Tensor, known: Tensor, sq_dist: Tensor | DistanceTable | None = None
+) -> tuple[Tensor, Tensor]:
+    """The 3-NN inverse-distance weights and indices of :func:`three_nn_interpolate`.
+
+    They depend on the points only, so a sampling made once per cloud can keep them
+    (:class:`gce.models.encoders.sampling.LevelSamples`) for every encoder reading that cloud.
+
+    Args:
+        unknown: ``(B, n, 3)`` points to interpolate at.
+        known: ``(B, m, 3)`` points carrying features, ``m >= 3``.
+        sq_dist: Optional precomputed table (see :func:`three_nn`).
+
+    Returns:
+        ``(weight (B, n, 3) float32, idx (B, n, 3) int64)``, no gradient.
+    """
     dist, idx = three_nn(unknown, known, sq_dist)
     recip = 1.0 / (dist + _INTERP_EPS)
-    weight = (recip / recip.sum(dim=-1, keepdim=True)).to(known_features.dtype)
+    return recip / recip.sum(dim=-1, keepdim=True), idx
+
+
+def interpolate_three(known_features: Tensor, weight: Tensor, idx: Tensor) -> Tensor:
+    """``Σ_i weight_i · known_features[idx_i]`` over the 3 neighbours: ``(B, n, C)``.
+
+    Args:
+        known_features: ``(B, m, C)``.
+        weight: ``(B, n, 3)`` from :func:`three_nn_weights`.
+        idx: ``(B, n, 3)`` from :func:`three_nn_weights`.
+    """
+    if known_features.ndim != 3 or known_features.shape[0] != idx.shape[0]:
+        raise ValueError(
+            f"known_features must be (B, m, C) with B = {idx.shape[0]}, got "
+            f"{tuple(known_features.shape)}"
+        )
     gathered = group_points(known_features, idx)  # (B, n, 3, C)
-    w = weight.unsqueeze(-1)
+    w = weight.to(known_features.dtype).unsqueeze(-1)
     out = gathered[:, :, 0] * w[:, :, 0]
     out = torch.addcmul(out, gathered[:, :, 1], w[:, :, 1])
     return torch.addcmul(out, gathered[:, :, 2], w[:, :, 2])

@@ -25,6 +25,12 @@ rounding, tested against the literal evaluation):
   half is composed with ``fc_delta``'s last Linear (two affine maps in a row), so one 256x256
   product per neighbour is saved.
 
+- The cosine similarity of the query to its k neighbours is ``q·n / (|q| |n|)`` from a batched
+  matrix-vector product and the norms (no normalised ``(B, M, k, d)`` copies), the pair
+  encoding runs over chunks of keypoints so its ``(B, M, M, d)`` tensor is never whole, and the
+  ReLUs after affine layers run in place. Inference at the paper configuration, batch 8,
+  without the image encoder: docs/performance.md#gafa-memory-traffic.
+
 At the paper configuration this is 2.56 instead of 5.83 GFLOPs per object for the two blocks
 (FlopCounterMode, batch 1).
 
@@ -44,12 +50,20 @@ from torch import Tensor, nn
 from gce.geometry.pointops import group_points, knn
 from gce.models.checkpointing import maybe_checkpoint
 
-__all__ = ["GAFABlock", "GeometricAwareFeatureAggregator"]
+__all__ = ["PAIR_CHUNK_FLOATS", "GAFABlock", "GeometricAwareFeatureAggregator"]
+
+PAIR_CHUNK_FLOATS = 1 << 20
+"""Floats (4 MB) of one keypoint chunk's neighbour or pair tensor in a :class:`GAFABlock`."""
 
 
 def _pe_mlp(d_model: int) -> nn.Sequential:
+    # In-place ReLUs: each follows a Linear, whose backward does not read its output.
     return nn.Sequential(
-        nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, d_model), nn.ReLU(), nn.Linear(d_model, d_model)
+        nn.Linear(3, 64),
+        nn.ReLU(inplace=True),
+        nn.Linear(64, d_model),
+        nn.ReLU(inplace=True),
+        nn.Linear(d_model, d_model),
     )
 
 
@@ -68,6 +82,26 @@ def _channels_last(layers: nn.Sequential, x: Tensor) -> Tensor:
         else:
             x = layer(x)
     return x
+
+
+def _cosine_to_neighbours(query: Tensor, neighbours: Tensor, eps: float = 1e-8) -> Tensor:
+    """``F.cosine_similarity(query.unsqueeze(2), neighbours, dim=-1)`` without its temporaries.
+
+    The same quantity, ``q·n / (max(|q|, eps) max(|n|, eps))``, formed from a batched
+    matrix-vector product and the norms instead of two normalised ``(B, M, k, d)`` copies
+    and their product.
+
+    Args:
+        query: ``(B, M, d)``.
+        neighbours: ``(B, M, k, d)``.
+        eps: Lower bound of each norm (``F.cosine_similarity``'s).
+
+    Returns:
+        ``(B, M, k)``.
+    """
+    dot = torch.matmul(neighbours, query.unsqueeze(-1)).squeeze(-1)
+    norms = torch.linalg.vector_norm(neighbours, dim=-1).clamp_min(eps)
+    return dot / (norms * torch.linalg.vector_norm(query, dim=-1, keepdim=True).clamp_min(eps))
 
 
 class GAFABlock(nn.Module):
@@ -108,29 +142,77 @@ class GAFABlock(nn.Module):
         )
 
     def _neighbour_embedding(
-        self, kpt_xyz: Tensor, point_features: Tensor, points: Tensor, idx: Tensor
+        self, kpt_xyz: Tensor, projected_features: Tensor, points: Tensor, idx: Tensor
     ) -> Tensor:
-        """``fc_delta_1(concat(knn_feature, fc_delta(kpt - knn_xyz)))``: (B, M, k, d)."""
-        knn_xyz = group_points(points, idx)  # (B, M, k, 3)
-        pos_hidden = self.fc_delta[:4](kpt_xyz.unsqueeze(2) - knn_xyz)  # (B, M, k, d)
+        """``fc_delta_1(concat(knn_feature, fc_delta(kpt - knn_xyz)))``: (B, m, k, d).
+
+        ``projected_features`` are the point features already multiplied by the feature half
+        of ``fc_delta_1``'s first weight (:meth:`_project_point_features`).
+        """
+        knn_xyz = group_points(points, idx)  # (B, m, k, 3)
+        pos_hidden = self.fc_delta[:4](kpt_xyz.unsqueeze(2) - knn_xyz)  # (B, m, k, d)
         first, pos_last = cast(nn.Linear, self.fc_delta_1[0]), cast(nn.Linear, self.fc_delta[4])
-        d = point_features.shape[-1]
-        w_feat, w_pos = first.weight[:, :d], first.weight[:, d:]
+        w_pos = first.weight[:, first.in_features - pos_last.out_features :]
         # Two affine maps in a row, composed once: W_pos (W4 h + b4) = (W_pos W4) h + W_pos b4.
         weight = w_pos @ pos_last.weight
         bias = first.bias + w_pos @ pos_last.bias
-        feat = group_points(F.linear(point_features, w_feat), idx)
-        hidden = F.relu(feat + F.linear(pos_hidden, weight, bias))
+        gathered = group_points(projected_features, idx)
+        shape = gathered.shape
+        hidden = torch.addmm(
+            gathered.view(-1, shape[-1]), pos_hidden.reshape(-1, pos_hidden.shape[-1]), weight.t()
+        )
+        # In place: addmm's backward does not read its output, nor ReLU's its input.
+        hidden = hidden.add_(bias).relu_().view(shape)
         return self.fc_delta_1[2](hidden)
+
+    def _project_point_features(self, point_features: Tensor) -> Tensor:
+        """The feature half of ``fc_delta_1``'s first Linear, applied once per point."""
+        first = cast(nn.Linear, self.fc_delta_1[0])
+        return F.linear(point_features, first.weight[:, : point_features.shape[-1]])
+
+    def _local_context(
+        self,
+        query: Tensor,
+        kpt_xyz: Tensor,
+        point_features: Tensor,
+        points: Tensor,
+        idx: Tensor,
+    ) -> Tensor:
+        """Softmax(cosine / τ)-weighted sum of the neighbour embeddings: (B, M, d).
+
+        Keypoints run in chunks (every step is per keypoint), so the (B, m, k, d) neighbour
+        tensors of one chunk stay in cache instead of being allocated whole.
+        """
+        projected = self._project_point_features(point_features)
+        batch, count = kpt_xyz.shape[:2]
+        rows = max(1, PAIR_CHUNK_FLOATS // max(1, batch * self.k * projected.shape[-1]))
+        chunks = []
+        for start in range(0, count, rows):
+            part = slice(start, start + rows)
+            neighbours = self._neighbour_embedding(
+                kpt_xyz[:, part], projected, points, idx[:, part]
+            )
+            weights = _cosine_to_neighbours(query[:, part], neighbours)
+            weights = F.softmax(weights / self.tau, dim=2)  # (B, m, k)
+            chunks.append(torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2))
+        return torch.cat(chunks, dim=1) if len(chunks) > 1 else chunks[0]
 
     def _pair_encoding(self, kpt_xyz: Tensor) -> Tensor:
         """``mean_j fc_delta_l(kpt_i - kpt_j)``: (B, M, d), evaluated exactly but cheaply."""
         lin0 = cast(nn.Linear, self.fc_delta_l[0])
         lin2, lin4 = self.fc_delta_l[2], self.fc_delta_l[4]
         proj = F.linear(kpt_xyz, lin0.weight)  # (B, M, 64)
-        pre = (proj + lin0.bias).unsqueeze(2) - proj.unsqueeze(1)  # (B, M, M, 64)
-        hidden = F.relu(lin2(F.relu(pre))).mean(dim=2)
-        return lin4(hidden)
+        shifted = proj + lin0.bias
+        batch, count = proj.shape[:2]
+        # Keypoints i in chunks: the (B, rows, M, d) pair tensor of a chunk stays in cache,
+        # where the whole (B, M, M, d) one (75 MB at the paper's batch 8) costs more in page
+        # faults and memory traffic than its matmul. Each row's mean over j is unchanged.
+        rows = max(1, PAIR_CHUNK_FLOATS // max(1, batch * count * lin2.out_features))
+        chunks = []
+        for start in range(0, count, rows):
+            pre = shifted[:, start : start + rows].unsqueeze(2) - proj.unsqueeze(1)
+            chunks.append(lin2(pre.relu_()).relu_().mean(dim=2))
+        return lin4(torch.cat(chunks, dim=1) if len(chunks) > 1 else chunks[0])
 
     def forward(
         self,
@@ -157,12 +239,10 @@ class GAFABlock(nn.Module):
             neighbour_idx = knn(kpt_xyz, points, self.k)[1]
         pre = kpt_features
         query = _channels_last(self.fc_in, kpt_features)  # (B, M, d)
-        neighbours = self._neighbour_embedding(
-            kpt_xyz, point_features, points, neighbour_idx[..., : self.k]
+        local = self._local_context(
+            query, kpt_xyz, point_features, points, neighbour_idx[..., : self.k]
         )
-        weights = F.cosine_similarity(query.unsqueeze(2), neighbours, dim=-1)
-        weights = F.softmax(weights / self.tau, dim=2)  # (B, M, k)
-        kpt_features = F.relu(torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2) + pre)
+        kpt_features = F.relu(local + pre)
 
         pre = kpt_features
         pos = self.fc_delta_abs(kpt_xyz) + self._pair_encoding(kpt_xyz)

@@ -403,3 +403,26 @@ def test_float64_inputs_keep_their_dtype() -> None:
 def test_bad_inputs_say_what_is_wrong(call, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         call()
+
+
+@pytest.mark.parametrize("keep_table", [False, True])
+@pytest.mark.parametrize("cloud", ["random", "grid"])
+def test_numpy_fps_loop_is_bitwise_the_torch_loop(keep_table: bool, cloud: str) -> None:
+    from gce.geometry.pointops import _FPS_INIT, _fps_steps_numpy, _fps_steps_torch
+
+    generator = torch.Generator().manual_seed(3)
+    if cloud == "random":
+        xyz = torch.rand(3, 3, 257, generator=generator) - 0.5
+    else:  # many equal distances: the first-maximum rule decides
+        axis = torch.arange(7, dtype=torch.float32) * 0.01
+        xyz = torch.cartesian_prod(axis, axis, axis)[:300].T.contiguous()
+        xyz = xyz.expand(2, 3, 300).contiguous()
+    runs = []
+    for steps in (_fps_steps_numpy, _fps_steps_torch):
+        running = torch.full((xyz.shape[0], 1, xyz.shape[2]), _FPS_INIT)
+        running[:, :, 5] = -1.0  # an excluded point
+        table = torch.empty(xyz.shape[0], 40, xyz.shape[2]) if keep_table else None
+        runs.append((steps(xyz, running, 40, 2, table), table))
+    assert torch.equal(runs[0][0], runs[1][0])
+    if keep_table:
+        assert torch.equal(runs[0][1], runs[1][1])

@@ -45,7 +45,8 @@ from gce.geometry.pointops import (
     ball_query_from_sq_dist,
     farthest_point_sample_with_table,
     group_points,
-    three_nn_interpolate,
+    interpolate_three,
+    three_nn_weights,
 )
 from gce.models.checkpointing import maybe_checkpoint
 from gce.models.encoders.sampling import LevelSamples, SamplingPlan, shared_plan
@@ -76,6 +77,10 @@ class _Norm(nn.Module):
         self.bn = (
             nn.BatchNorm1d(channels) if layout == "channels_last" else nn.BatchNorm2d(channels)
         )
+
+
+CHUNK_FLOATS = 1 << 20
+"""Floats (4 MB) of one chunk of grouped features when an SA scale runs without batch statistics."""
 
 
 class _Layer(nn.Module):
@@ -202,7 +207,9 @@ class _SetAbstractionMSG(nn.Module):
             ball_query_from_sq_dist(radius, nsample, sq_dist)
             for radius, nsample in zip(self.radii, self.nsamples, strict=True)
         )
-        return LevelSamples(group_points(xyz, fps_idx), sq_dist, neighbours)
+        new_xyz = group_points(xyz, fps_idx)
+        interpolation = three_nn_weights(xyz, new_xyz, sq_dist)
+        return LevelSamples(new_xyz, sq_dist, neighbours, interpolation)
 
     def features(
         self, xyz: Tensor, new_xyz: Tensor, features: Tensor | None, *neighbours: Tensor
@@ -225,6 +232,27 @@ class _SetAbstractionMSG(nn.Module):
         per_point = mlp.first_preactivation(
             torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
         )
+        if any(mlp.layer(j).batch_stats for j in range(mlp.depth)):
+            return self._grouped_mlp(mlp, per_point, new_xyz, idx)
+        # Without batch statistics every centre is independent: centres in chunks keep the
+        # (B, s, k, C) grouped tensors in cache instead of allocating them whole.
+        batch, centres, nsample = idx.shape
+        widest = max(mlp.layer(j).conv.weight.shape[0] for j in range(mlp.depth))
+        rows = max(1, CHUNK_FLOATS // max(1, batch * nsample * widest))
+        if rows >= centres:
+            return self._grouped_mlp(mlp, per_point, new_xyz, idx)
+        return torch.cat(
+            [
+                self._grouped_mlp(mlp, per_point, new_xyz[:, i : i + rows], idx[:, i : i + rows])
+                for i in range(0, centres, rows)
+            ],
+            dim=1,
+        )
+
+    def _grouped_mlp(
+        self, mlp: _SharedMLP, per_point: Tensor, new_xyz: Tensor, idx: Tensor
+    ) -> Tensor:
+        """Group layer 0's per-point pre-activations, finish the MLP, max-pool: (B, S, C)."""
         pre = group_points(per_point, idx)  # (B, S, k, C1)
         if self.use_xyz:
             pre.sub_(F.linear(new_xyz, mlp.first_weight()[:, :3]).unsqueeze(2))
@@ -260,28 +288,25 @@ class _FeaturePropagation(nn.Module):
         self.mlp = _SharedMLP(widths, layout)
 
     def forward(
-        self,
-        unknown: Tensor,
-        known: Tensor,
-        skip: Tensor | None,
-        known_features: Tensor,
-        sq_dist: DistanceTable,
+        self, skip: Tensor | None, known_features: Tensor, weight: Tensor, idx: Tensor
     ) -> Tensor:
-        """Features ``(B, n, C_out)`` at ``unknown`` from ``known`` ones (table ``(B, m, n)``)."""
+        """Features ``(B, n, C_out)`` at the level's points from its centres' ``(B, m, C)``.
+
+        ``weight`` and ``idx`` (``(B, n, 3)``) are the level's 3-NN interpolation
+        (:attr:`gce.models.encoders.sampling.LevelSamples.interpolation`).
+        """
         if self.layout == "conv2d":
-            x = three_nn_interpolate(unknown, known, known_features, sq_dist)
+            x = interpolate_three(known_features, weight, idx)
             if skip is not None:
                 x = torch.cat([x, skip], dim=-1)
             x = x.transpose(1, 2).unsqueeze(-1).contiguous()  # (B, C, n, 1)
             return self.mlp.forward_conv2d(x).squeeze(-1).transpose(1, 2)
-        weight = self.mlp.first_weight()
         coarse = self.coarse_channels
         # Interpolation is linear: project the m coarse features first, interpolate after.
-        pre = three_nn_interpolate(
-            unknown, known, F.linear(known_features, weight[:, :coarse]), sq_dist
-        )
+        first = self.mlp.first_weight()
+        pre = interpolate_three(F.linear(known_features, first[:, :coarse]), weight, idx)
         if skip is not None:
-            pre = pre + F.linear(skip, weight[:, coarse:])
+            pre = pre + F.linear(skip, first[:, coarse:])
         if not self.mlp.layer(0).batch_stats:
             pre = pre + self.mlp.layer(0).folded()[1]
         return self.mlp.rest_channels_last(self.mlp.finish_first(pre))
@@ -370,11 +395,9 @@ class PointNet2MSG(PointEncoder):
                 self.activation_checkpointing,
                 self.FP_modules[level],
                 self.FP_modules[level],
-                level_xyz[level],
-                level_xyz[level + 1],
                 level_features[level],
                 coarse,
-                plan.levels[level].sq_dist,
+                *plan.levels[level].interpolation,
             )
         return cast(Tensor, coarse)  # the coarsest level always has features
 

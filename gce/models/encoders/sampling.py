@@ -35,16 +35,26 @@ class LevelSamples:
         sq_dist: ``(B, S, N)`` squared distances from the centres to the level's input points
             (columns in the FPS kernel's order, see :class:`gce.geometry.pointops.DistanceTable`).
         neighbours: Per ball-query scale, ``(B, S, k)`` int64 indices into the input points.
+        interpolation: The feature-propagation step back to the level's input points: 3-NN
+            weights ``(B, N, 3)`` and indices into the centres ``(B, N, 3)``
+            (:func:`gce.geometry.pointops.three_nn_weights`).
     """
 
     new_xyz: Tensor
     sq_dist: DistanceTable
     neighbours: tuple[Tensor, ...]
+    interpolation: tuple[Tensor, Tensor]
 
     def rows(self, index: Tensor) -> LevelSamples:
         """The samples of the clouds ``index`` (int64 ``(b,)``) of the batch."""
         table = DistanceTable(self.sq_dist.values[index], self.sq_dist.columns)
-        return LevelSamples(self.new_xyz[index], table, tuple(n[index] for n in self.neighbours))
+        weight, idx = self.interpolation
+        return LevelSamples(
+            self.new_xyz[index],
+            table,
+            tuple(n[index] for n in self.neighbours),
+            (weight[index], idx[index]),
+        )
 
 
 @dataclasses.dataclass(frozen=True)
