@@ -142,6 +142,10 @@ class TrainerConfig:
         compile: ``torch.compile`` the pose network's dense blocks (detector, GAFA blocks, NOCS
             predictor, reconstructor, pose head) before training; the point sampling stays
             eager. Measured in ``gce bench --measures compile`` (docs/performance.md).
+        threads: torch intra-op threads of every trained stage (``torch.set_num_threads``);
+            0 leaves torch's default (one per core). Fixed in a recipe rather than tuned at
+            run time: the thread count changes float results and so exact resumption
+            (docs/performance.md#threads).
     """
 
     accelerator: str = "auto"
@@ -163,6 +167,7 @@ class TrainerConfig:
     num_sanity_val_steps: int = bounded(0, Range(0, also=(-1,), note="-1: every validation batch"))
     enable_progress_bar: bool = True
     compile: bool = False
+    threads: int = bounded(0, NON_NEGATIVE)
 
 
 @dataclasses.dataclass

@@ -547,6 +547,7 @@ class Pipeline:
             "plugins": self.plugins(name),
         }
         seed = stage.seed()
+        _set_threads(self.loaded.recipe.trainer.threads)
         _seed_everything(seed)
         try:
             with self.store.write(name, digest, record) as tmp:
@@ -623,6 +624,14 @@ def _keep_metrics_log(run_dir: Path) -> None:
 def _write_run_record(run_dir: Path, stage: str, digest: str, finished: bool) -> None:
     record = {"stage": stage, "hash": digest, "finished": finished}
     (run_dir / RUN_RECORD).write_text(json.dumps(record))
+
+
+def _set_threads(threads: int) -> None:
+    """torch's intra-op thread count for the stage (0: leave torch's default)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 def _seed_everything(seed: int) -> None:

@@ -96,3 +96,31 @@ def test_unknown_stage_name_in_only(setup) -> None:
     recipe, _, _ = setup
     with pytest.raises(UserError, match="--stage prototypes"):
         fit(recipe, only=["prototypes"])
+
+
+def test_recipe_thread_count_applies_to_every_trained_stage(
+    setup, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``trainer.threads`` fixes torch's intra-op threads while a stage runs; 0 leaves them."""
+    import torch
+
+    from helpers import fake_stages
+
+    seen: list[int] = []
+    original = fake_stages._Counting.run
+
+    def run(self, context):
+        seen.append(torch.get_num_threads())
+        return original(self, context)
+
+    monkeypatch.setattr(fake_stages._Counting, "run", run)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        fit(setup[0], "trainer.threads=1")
+        assert seen == [1, 1]
+        torch.set_num_threads(2)
+        fit(setup[0], "trainer.threads=0", "pose.seed=6")  # pose reruns, threads untouched
+        assert seen[2:] == [2]
+    finally:
+        torch.set_num_threads(before)
