@@ -627,7 +627,7 @@ def _write_run_record(run_dir: Path, stage: str, digest: str, finished: bool) ->
 
 
 def _set_threads(threads: int) -> None:
-    """torch's intra-op thread count for the stage (0: leave torch's default)."""
+    """Set the intra-op thread count of torch for the stage (0: leave its default)."""
     if threads:
         import torch
 
