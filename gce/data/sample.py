@@ -256,7 +256,8 @@ def build_sample(
 
     s = config.image_size
     rgb = _resize(frame.rgb[rmin:rmax, cmin:cmax], s, cv2.INTER_LINEAR).astype(np.float32)
-    rgb = (rgb / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    # float32 throughout (NEP 50); the astype only tells the type checker so
+    rgb = ((rgb / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).astype(np.float32, copy=False)
     ratio = s / side
     choose_crop = (np.floor(rows * ratio) * s + np.floor(cols * ratio)).astype(np.int64)
 

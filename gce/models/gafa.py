@@ -200,7 +200,7 @@ class GAFABlock(nn.Module):
     def _pair_encoding(self, kpt_xyz: Tensor) -> Tensor:
         """``mean_j fc_delta_l(kpt_i - kpt_j)``: (B, M, d), evaluated exactly but cheaply."""
         lin0 = cast(nn.Linear, self.fc_delta_l[0])
-        lin2, lin4 = self.fc_delta_l[2], self.fc_delta_l[4]
+        lin2, lin4 = cast(nn.Linear, self.fc_delta_l[2]), self.fc_delta_l[4]
         proj = F.linear(kpt_xyz, lin0.weight)  # (B, M, 64)
         shifted = proj + lin0.bias
         batch, count = proj.shape[:2]

@@ -133,3 +133,18 @@ def test_mismatched_widths_are_explained() -> None:
         )
     with pytest.raises(ValueError, match="set the fusion's feature_dim to 32"):
         GCEPoseNet(TINY, 3, image, points, NoPrior(PriorConfig()), NoFusion(NoFusion.Config()))
+
+
+def test_bf16_autocast_training_step_is_finite_and_close_to_float32() -> None:
+    """What ``trainer.precision: bf16-mixed`` runs on a CPU: the full network under autocast."""
+    net = network("instance_semantic").train()
+    batch = inputs()
+    reference = net(**batch)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        out = net(**batch)
+        loss = out.rotation.sum() + out.translation.sum() + out.keypoint_nocs.sum()
+    loss.backward()
+    grads = [p.grad for p in net.parameters() if p.requires_grad and p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    # bf16 keeps ~3 significant digits: the outputs move, but not far
+    torch.testing.assert_close(out.translation.float(), reference.translation, atol=0.05, rtol=0)
