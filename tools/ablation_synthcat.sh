@@ -3,7 +3,7 @@
 # equal seed and budget per run: recipes/synthcat.yaml's pose stage, seeds 0 and 1.
 #
 #   bash tools/ablation_synthcat.sh            # runs every sweep (resumable), then the tables
-#   JOBS=2 OMP_NUM_THREADS=1 bash tools/ablation_synthcat.sh   # two points at once, 1 thread each
+#   JOBS=2 bash tools/ablation_synthcat.sh     # two points at once, one torch thread each
 #
 # The shape stages are trained once per image encoder and shared by every point through the
 # content-addressed artifact store; rerunning skips finished points.
@@ -14,6 +14,8 @@ SEEDS=${SEEDS:-0,1}
 RECIPE=recipes/synthcat.yaml
 # the ablation budget: 160 pose steps per run (the demo recipe itself trains 1,600)
 BUDGET=(pose.epochs=20 pose.val_every_n_epochs=5)
+# points running side by side get one torch thread each (the CPU preset fixes 2 for one run)
+if [ "$JOBS" -gt 1 ]; then BUDGET+=(trainer.threads=1); fi
 OUT=${OUT:-runs/ablation}
 VIT=("~pose.image_encoder" "pose.image_encoder={name: vit_demo, image_size: 112}" "pose.prior.semantic_dim=96")
 

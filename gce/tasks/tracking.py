@@ -30,18 +30,22 @@ def wandb_mode(loaded: LoadedRecipe) -> str:
     return os.environ.get("WANDB_MODE") or loaded.recipe.tracking.mode
 
 
-_LITMODELS_TIP = "Tip: For seamless cloud uploads and versioning"
+_LIGHTNING_TIPS = (
+    "Tip: For seamless cloud uploads and versioning",  # litmodels
+    "Tip: For seamless cloud logging and experiment tracking",  # litlogger (Lightning 2.6)
+)
 _LOG_DIR_WARNING = r"Experiment logs directory .* exists and is not empty"
 
 
-class _DropLitmodelsTip(logging.Filter):
-    """Lightning advertises the litmodels service at every ``fit``; gce uploads nothing."""
+class _DropLightningTips(logging.Filter):
+    """Lightning advertises its cloud services at every ``fit``; gce uploads nothing."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return _LITMODELS_TIP not in record.getMessage()
+        message = record.getMessage()
+        return not any(tip in message for tip in _LIGHTNING_TIPS)
 
 
-logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_DropLitmodelsTip())
+logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_DropLightningTips())
 
 
 class RunDirCSVLogger(CSVLogger):

@@ -55,16 +55,14 @@ def test_csv_logger_in_a_run_dir_with_gce_files_does_not_warn(tmp_path: Path) ->
         logger.log_metrics({"loss": 1.0}, step=0)
         logger.save()
     assert (tmp_path / "metrics.csv").is_file()
-    record = logging.LogRecord(
-        "lightning.pytorch.utilities.rank_zero",
-        logging.INFO,
-        "",
-        0,
+    for tip in (
         "💡 Tip: For seamless cloud uploads and versioning, try installing litmodels",
-        None,
-        None,
-    )
-    assert not logging.getLogger("lightning.pytorch.utilities.rank_zero").filter(record)
+        "💡 Tip: For seamless cloud logging and experiment tracking, try installing litlogger",
+    ):
+        record = logging.LogRecord(
+            "lightning.pytorch.utilities.rank_zero", logging.INFO, "", 0, tip, None, None
+        )
+        assert not logging.getLogger("lightning.pytorch.utilities.rank_zero").filter(record)
 
 
 def test_wandb_config_names_the_plugin_versions(tmp_path: Path, fake_registry) -> None:
