@@ -6,3 +6,4 @@ trainer:
   strategy: ddp         # Lightning's DistributedDataParallel (launches one process per GPU)
   sync_batchnorm: true  # PointNet++'s BatchNorm statistics over the global batch
   precision: 32-true    # full float32
+  threads: 0            # torch's default threads (one per core)

@@ -7,3 +7,4 @@ trainer:
   strategy: ddp_spawn     # spawned workers: safe in-process and under pytest
   sync_batchnorm: true    # as the ddp preset
   precision: 32-true      # full float32
+  threads: 0              # torch's default threads

@@ -4,3 +4,4 @@ trainer:
   devices: 1         # one process on one GPU
   strategy: auto     # no distribution
   precision: 32-true # "bf16-mixed" trades exactness for speed on Ampere and newer
+  threads: 0         # torch's default threads (one per core)

@@ -9,3 +9,4 @@ trainer:
   strategy: ddp                                        # one process per task, started by srun
   sync_batchnorm: true                                 # BatchNorm over the global batch
   precision: 32-true                                   # full float32
+  threads: 0                                           # torch's default threads (one per core)

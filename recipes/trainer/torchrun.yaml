@@ -8,3 +8,4 @@ trainer:
   strategy: ddp                                           # processes already started by torchrun
   sync_batchnorm: true                                    # BatchNorm over the global batch
   precision: 32-true                                      # full float32
+  threads: 0                                              # torch's default threads (one per core)
