@@ -272,8 +272,9 @@ def _fps(
         # all are excluded every pick is point 0 (first in both orders), as in the kernel.
         running.masked_fill_(magnitude.double() <= _NEAR_ORIGIN, -1.0)
     sq_dist = xt.new_empty(batch, npoint, n) if keep_sq_dist else None
-    steps = _fps_steps_numpy if xt.device.type == "cpu" and xt.dtype == torch.float32 else None
-    idx = (steps or _fps_steps_torch)(xt, running, npoint, start_index, sq_dist)
+    on_cpu32 = xt.device.type == "cpu" and xt.dtype == torch.float32
+    loop = _fps_steps_numpy if on_cpu32 else _fps_steps_torch
+    idx = loop(xt, running, npoint, start_index, sq_dist)
     if order is not None:
         idx = order[idx]
     return idx, None if sq_dist is None else DistanceTable(sq_dist, order)

@@ -49,11 +49,9 @@ from torch import Tensor, nn
 
 from gce.geometry.pointops import group_points, knn
 from gce.models.checkpointing import maybe_checkpoint
+from gce.models.chunking import over_row_chunks
 
-__all__ = ["PAIR_CHUNK_FLOATS", "GAFABlock", "GeometricAwareFeatureAggregator"]
-
-PAIR_CHUNK_FLOATS = 1 << 20
-"""Floats (4 MB) of one keypoint chunk's neighbour or pair tensor in a :class:`GAFABlock`."""
+__all__ = ["GAFABlock", "GeometricAwareFeatureAggregator"]
 
 
 def _pe_mlp(d_model: int) -> nn.Sequential:
@@ -184,18 +182,17 @@ class GAFABlock(nn.Module):
         tensors of one chunk stay in cache instead of being allocated whole.
         """
         projected = self._project_point_features(point_features)
-        batch, count = kpt_xyz.shape[:2]
-        rows = max(1, PAIR_CHUNK_FLOATS // max(1, batch * self.k * projected.shape[-1]))
-        chunks = []
-        for start in range(0, count, rows):
-            part = slice(start, start + rows)
+
+        def rows(part: slice) -> Tensor:
             neighbours = self._neighbour_embedding(
                 kpt_xyz[:, part], projected, points, idx[:, part]
             )
             weights = _cosine_to_neighbours(query[:, part], neighbours)
             weights = F.softmax(weights / self.tau, dim=2)  # (B, m, k)
-            chunks.append(torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2))
-        return torch.cat(chunks, dim=1) if len(chunks) > 1 else chunks[0]
+            return torch.matmul(weights.unsqueeze(2), neighbours).squeeze(2)
+
+        batch, count = kpt_xyz.shape[:2]
+        return over_row_chunks(rows, count, batch * self.k * projected.shape[-1])
 
     def _pair_encoding(self, kpt_xyz: Tensor) -> Tensor:
         """``mean_j fc_delta_l(kpt_i - kpt_j)``: (B, M, d), evaluated exactly but cheaply."""
@@ -203,16 +200,15 @@ class GAFABlock(nn.Module):
         lin2, lin4 = cast(nn.Linear, self.fc_delta_l[2]), self.fc_delta_l[4]
         proj = F.linear(kpt_xyz, lin0.weight)  # (B, M, 64)
         shifted = proj + lin0.bias
+
+        def rows(part: slice) -> Tensor:
+            pre = shifted[:, part].unsqueeze(2) - proj.unsqueeze(1)  # (B, m, M, 64)
+            return lin2(pre.relu_()).relu_().mean(dim=2)
+
+        # Keypoints i in chunks (each row's mean over j is unchanged): the whole (B, M, M, d)
+        # pair tensor is 75 MB at the paper's batch 8.
         batch, count = proj.shape[:2]
-        # Keypoints i in chunks: the (B, rows, M, d) pair tensor of a chunk stays in cache,
-        # where the whole (B, M, M, d) one (75 MB at the paper's batch 8) costs more in page
-        # faults and memory traffic than its matmul. Each row's mean over j is unchanged.
-        rows = max(1, PAIR_CHUNK_FLOATS // max(1, batch * count * lin2.out_features))
-        chunks = []
-        for start in range(0, count, rows):
-            pre = shifted[:, start : start + rows].unsqueeze(2) - proj.unsqueeze(1)
-            chunks.append(lin2(pre.relu_()).relu_().mean(dim=2))
-        return lin4(torch.cat(chunks, dim=1) if len(chunks) > 1 else chunks[0])
+        return lin4(over_row_chunks(rows, count, batch * count * lin2.out_features))
 
     def forward(
         self,

@@ -107,12 +107,12 @@ def test_keypoint_chunks_compute_the_same_block(
     inputs: tuple[torch.Tensor, ...], train: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Chunked pair and neighbour tensors (a few keypoints at a time) give the literal block."""
-    import gce.models.gafa as gafa_module
+    import gce.models.chunking as chunking
 
     gafa = GeometricAwareFeatureAggregator(TINY).train(train)
     kpt_f, kpt_xyz, pts_f, pts = inputs
     expected = kpt_f
     for block in gafa.GAFA_blocks:
         expected = _literal_block(block, expected, kpt_xyz, pts_f, pts)
-    monkeypatch.setattr(gafa_module, "PAIR_CHUNK_FLOATS", 2 * 2 * 6 * 16)  # 2 keypoints a chunk
+    monkeypatch.setattr(chunking, "CHUNK_FLOATS", 2 * 2 * 6 * 16)  # 2 keypoints a chunk
     torch.testing.assert_close(gafa(*inputs), expected, atol=1e-5, rtol=1e-4)

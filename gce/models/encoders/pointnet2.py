@@ -49,6 +49,7 @@ from gce.geometry.pointops import (
     three_nn_weights,
 )
 from gce.models.checkpointing import maybe_checkpoint
+from gce.models.chunking import over_row_chunks
 from gce.models.encoders.sampling import LevelSamples, SamplingPlan, shared_plan
 from gce.models.interfaces import PointEncoder
 
@@ -77,10 +78,6 @@ class _Norm(nn.Module):
         self.bn = (
             nn.BatchNorm1d(channels) if layout == "channels_last" else nn.BatchNorm2d(channels)
         )
-
-
-CHUNK_FLOATS = 1 << 20
-"""Floats (4 MB) of one chunk of grouped features when an SA scale runs without batch statistics."""
 
 
 class _Layer(nn.Module):
@@ -232,21 +229,16 @@ class _SetAbstractionMSG(nn.Module):
         per_point = mlp.first_preactivation(
             torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
         )
+        batch, centres, nsample = idx.shape
         if any(mlp.layer(j).batch_stats for j in range(mlp.depth)):
             return self._grouped_mlp(mlp, per_point, new_xyz, idx)
         # Without batch statistics every centre is independent: centres in chunks keep the
         # (B, s, k, C) grouped tensors in cache instead of allocating them whole.
-        batch, centres, nsample = idx.shape
         widest = max(mlp.layer(j).conv.weight.shape[0] for j in range(mlp.depth))
-        rows = max(1, CHUNK_FLOATS // max(1, batch * nsample * widest))
-        if rows >= centres:
-            return self._grouped_mlp(mlp, per_point, new_xyz, idx)
-        return torch.cat(
-            [
-                self._grouped_mlp(mlp, per_point, new_xyz[:, i : i + rows], idx[:, i : i + rows])
-                for i in range(0, centres, rows)
-            ],
-            dim=1,
+        return over_row_chunks(
+            lambda part: self._grouped_mlp(mlp, per_point, new_xyz[:, part], idx[:, part]),
+            centres,
+            batch * nsample * widest,
         )
 
     def _grouped_mlp(

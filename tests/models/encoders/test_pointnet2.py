@@ -226,7 +226,7 @@ def test_torch_free_tie_rules_agree_with_pointops() -> None:
 
 def test_eval_centre_chunks_are_the_same_function(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without batch statistics an SA scale runs over chunks of centres: same features."""
-    import gce.models.encoders.pointnet2 as pointnet2
+    import gce.models.chunking as chunking
 
     torch.manual_seed(4)
     fast, ref = _pair(Config.tiny(in_features=2))
@@ -234,7 +234,7 @@ def test_eval_centre_chunks_are_the_same_function(monkeypatch: pytest.MonkeyPatc
     xyz, features = fast.example_inputs(2)
     with torch.no_grad():
         whole = fast(xyz, features)
-        monkeypatch.setattr(pointnet2, "CHUNK_FLOATS", 64)  # a centre or two per chunk
+        monkeypatch.setattr(chunking, "CHUNK_FLOATS", 64)  # a centre or two per chunk
         chunked = fast(xyz, features)
         # Equal up to the matmul blocking of a different row count.
         torch.testing.assert_close(chunked, whole, rtol=1e-6, atol=1e-6)
