@@ -144,6 +144,20 @@ def bounded(default: Any, allowed: Range | tuple[float | None, float | None], do
     return dataclasses.field(default=default, metadata=metadata)
 
 
+HASH_OMITS_DEFAULT = "hash_omits_default"
+"""Field metadata key: the artifact hash leaves the field out while it holds its default."""
+
+
+def added_option(default: Any) -> Any:
+    """Declare an option added after artifacts were hashed without it.
+
+    At its default the option reproduces the earlier behaviour, so the artifact hash leaves it
+    out (:func:`gce.pipeline.store.canonical_json`): artifacts trained before the option
+    existed keep their hash and are reused. Any other value enters the hash as usual.
+    """
+    return dataclasses.field(default=default, metadata={HASH_OMITS_DEFAULT: True})
+
+
 def field_range(field: dataclasses.Field[Any]) -> Range | None:
     """Return a field's declared :class:`Range` (metadata ``range``), or None."""
     allowed = field.metadata.get("range")

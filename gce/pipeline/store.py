@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from gce import __version__
+from gce.config.schema import HASH_OMITS_DEFAULT
 from gce.errors import DataError
 from gce.pipeline import manifest as file_manifest
 from gce.pipeline.manifest import DamagedArtifactError
@@ -54,13 +55,21 @@ VERIFIED = ".verified"
 
 
 def canonical_json(value: Any) -> str:
-    """Serialise dataclasses, mappings and sequences deterministically (sorted keys)."""
+    """Serialise dataclasses, mappings and sequences deterministically (sorted keys).
+
+    A dataclass field declared with :func:`gce.config.schema.added_option` is left out while it
+    holds its default, so that adding an option does not change existing artifacts' hashes.
+    """
     return json.dumps(_plain(value), sort_keys=True, separators=(",", ":"))
 
 
 def _plain(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {
+            f.name: _plain(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if not (f.metadata.get(HASH_OMITS_DEFAULT) and getattr(value, f.name) == f.default)
+        }
     if hasattr(value, "node") and callable(value.node):  # a recipe ComponentSpec
         return _plain(value.node())
     if isinstance(value, Mapping):

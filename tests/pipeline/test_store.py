@@ -1,15 +1,26 @@
-"""The data fingerprint hashes content: not the data's location, not its file times."""
+"""The data fingerprint hashes content: not the data's location, not its file times.
+
+And the artifact hash of a config: options added later leave earlier hashes unchanged.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
 
 import pytest
 
+from gce.config.network import NetworkConfig
+from gce.config.schema import added_option
 from gce.errors import DataError
-from gce.pipeline.store import FINGERPRINT_CACHE, fingerprint_data
+from gce.pipeline.store import (
+    FINGERPRINT_CACHE,
+    artifact_hash,
+    canonical_json,
+    fingerprint_data,
+)
 
 
 def _data(root: Path) -> Path:
@@ -105,3 +116,24 @@ def test_a_recipe_on_a_copy_of_its_data_resolves_to_the_same_artifacts(
     second = tmp_path / "again"
     shutil.copytree(copy, second)
     assert hashes(second, tmp_path / "runs_c") == without != first
+
+
+def test_an_added_option_at_its_default_keeps_earlier_hashes() -> None:
+    @dataclasses.dataclass
+    class Before:
+        width: int = 8
+
+    @dataclasses.dataclass
+    class After:
+        width: int = 8
+        head: str = added_option("old")
+
+    def pose_hash(config: object) -> str:
+        return artifact_hash("pose", config, {}, "data")
+
+    assert pose_hash(After()) == pose_hash(Before())
+    assert pose_hash(After(head="new")) != pose_hash(Before())
+    assert pose_hash(After(width=9)) != pose_hash(Before())
+    # The pose network's new head options are such options: the paper's network hashes as before.
+    assert "pose_rotation" not in canonical_json(NetworkConfig())
+    assert "pose_rotation" in canonical_json(NetworkConfig(pose_rotation="procrustes_residual"))
