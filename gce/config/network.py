@@ -10,7 +10,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from gce.config.schema import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, bounded, check_ranges
+from gce.config.schema import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    added_option,
+    bounded,
+    check_ranges,
+)
 
 
 @dataclasses.dataclass
@@ -34,6 +41,12 @@ class NetworkConfig:
         points_per_keypoint: Points the reconstructor decodes per keypoint (10).
         pose_hidden: Pose/size head hidden width (512).
         pose_bottleneck: Pose/size head bottleneck width (256).
+        pose_head_norm: ``none`` (AG-Pose) or ``batch``: BatchNorm1d in the pose/size head's
+            MLPs and on its pooled features (a demo option against the head's collapse to one
+            rotation per category, docs/ablation.md#why-the-yaw-comes-late).
+        pose_rotation: ``regress`` (AG-Pose) or ``procrustes_residual``: the head corrects
+            the closed-form rotation from the keypoint NOCS to the keypoints (a demo option,
+            same page).
         image_projection_order: ``project_first`` (fewest FLOPs) or ``sample_first``
             (AG-Pose's order); equal outputs up to float rounding.
         activation_checkpointing: Recompute the PointNet++ levels and the GAFA blocks in
@@ -58,6 +71,8 @@ class NetworkConfig:
     points_per_keypoint: int = bounded(10, AT_LEAST_ONE)
     pose_hidden: int = bounded(512, AT_LEAST_ONE)
     pose_bottleneck: int = bounded(256, AT_LEAST_ONE)
+    pose_head_norm: Literal["none", "batch"] = added_option("none")
+    pose_rotation: Literal["regress", "procrustes_residual"] = added_option("regress")
     image_projection_order: Literal["project_first", "sample_first"] = "project_first"
     activation_checkpointing: bool = False
 

@@ -132,7 +132,11 @@ class GCEPoseNet(nn.Module):
         )
         self.estimator = PoseSizeEstimator(
             PoseSizeEstimator.Config(
-                dim=c.feature_dim, hidden=c.pose_hidden, bottleneck=c.pose_bottleneck
+                dim=c.feature_dim,
+                hidden=c.pose_hidden,
+                bottleneck=c.pose_bottleneck,
+                norm=c.pose_head_norm,
+                rotation=c.pose_rotation,
             )
         )
         self.set_activation_checkpointing(c.activation_checkpointing)

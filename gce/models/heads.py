@@ -15,7 +15,11 @@ Paper §3.3 (NOCS after the self-attention module and MLP, reconstruction module
 - :class:`PoseSizeEstimator`: per-keypoint ``[MLP(kpt) ; f ; MLP(nocs)]`` -> MLP -> concat its
   mean -> MLP -> average pool -> three heads: 6D rotation (y-first Gram-Schmidt, AG-Pose
   ``Ortho6d2Mat``), translation relative to the observed points' centroid, absolute metric
-  size (no category prior).
+  size (no category prior). Two options that AG-Pose does not have, for short CPU schedules
+  where the head otherwise collapses to one rotation per category
+  (docs/ablation.md#why-the-yaw-comes-late): BatchNorm in the head (``norm="batch"``) and a
+  rotation that corrects the closed-form NOCS-to-keypoint alignment
+  (``rotation="procrustes_residual"``, Kabsch 1976) instead of regressing it from nothing.
 
 Gradient stops (docs/reference-behaviour.md#gradient-stops): the pose head takes the keypoint NOCS
 detached
@@ -29,12 +33,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from typing import cast
+from typing import Literal, cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gce.geometry.alignment import kabsch_rotation
 from gce.models.attention import SelfAttnLayer
 
 __all__ = [
@@ -231,11 +236,21 @@ class Reconstructor(nn.Module):
         return delta + kpt_xyz.repeat_interleave(ppk, dim=1), delta
 
 
-def _mlp1d(widths: tuple[int, ...]) -> nn.Sequential:
-    """Conv1d 1x1 layers with a ReLU after each (the estimator's point MLPs)."""
+_IDENTITY_6D = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+"""The 6D ``[x_raw ; y_raw]`` of the identity under :func:`ortho6d_to_matrix`."""
+
+
+def _mlp1d(widths: tuple[int, ...], batch_norm: bool = False) -> nn.Sequential:
+    """Conv1d 1x1 layers with a ReLU after each (the estimator's point MLPs).
+
+    With ``batch_norm`` a BatchNorm1d sits between each convolution and its ReLU.
+    """
     layers: list[nn.Module] = []
     for w_in, w_out in itertools.pairwise(widths):
-        layers += [nn.Conv1d(w_in, w_out, 1), nn.ReLU()]
+        layers.append(nn.Conv1d(w_in, w_out, 1))
+        if batch_norm:
+            layers.append(nn.BatchNorm1d(w_out))
+        layers.append(nn.ReLU())
     return nn.Sequential(*layers)
 
 
@@ -268,22 +283,42 @@ class PoseSizeEstimator(nn.Module):
                 ``pose_mlp2`` takes twice this) and the heads' second layer (256).
             detach_nocs: Stop the gradient from the pose head into the NOCS prediction
                 (AG-Pose: yes).
+            norm: ``"none"`` (AG-Pose: no normalisation in this head) or ``"batch"``:
+                BatchNorm1d before every ReLU of the point MLPs and on the pooled features,
+                so that what varies between samples reaches the three heads at unit scale
+                (docs/ablation.md#why-the-yaw-comes-late). Not loadable from AG-Pose
+                checkpoints.
+            rotation: ``"regress"`` (AG-Pose: the 6D head's output is the rotation) or
+                ``"procrustes_residual"``: the 6D head corrects the closed-form rotation
+                that maps the keypoint NOCS onto the keypoints
+                (:func:`gce.geometry.alignment.kabsch_rotation`, no gradient through it);
+                a zero output keeps that rotation. Same parameters as ``"regress"``.
         """
 
         dim: int = 256
         hidden: int = 512
         bottleneck: int = 256
         detach_nocs: bool = True
+        norm: Literal["none", "batch"] = "none"
+        rotation: Literal["regress", "procrustes_residual"] = "regress"
 
     def __init__(self, config: Config | None = None) -> None:
         super().__init__()
         self.config = c = config or self.Config()
-        self.pts_mlp1 = _mlp1d((3, 32, 64))
-        self.pts_mlp2 = _mlp1d((3, 32, 64))
-        self.pose_mlp1 = _mlp1d((64 + c.dim + 64, c.hidden, c.bottleneck))
+        if c.norm not in ("none", "batch"):
+            raise ValueError(f"norm must be 'none' or 'batch', got {c.norm!r}")
+        if c.rotation not in ("regress", "procrustes_residual"):
+            raise ValueError(
+                f"rotation must be 'regress' or 'procrustes_residual', got {c.rotation!r}"
+            )
+        bn = c.norm == "batch"
+        self.pts_mlp1 = _mlp1d((3, 32, 64), bn)
+        self.pts_mlp2 = _mlp1d((3, 32, 64), bn)
+        self.pose_mlp1 = _mlp1d((64 + c.dim + 64, c.hidden, c.bottleneck), bn)
         self.pose_mlp2 = nn.Sequential(
-            *_mlp1d((2 * c.bottleneck, c.hidden, c.hidden)), nn.AdaptiveAvgPool1d(1)
+            *_mlp1d((2 * c.bottleneck, c.hidden, c.hidden), bn), nn.AdaptiveAvgPool1d(1)
         )
+        self.pooled_norm: nn.Module = nn.BatchNorm1d(c.hidden) if bn else nn.Identity()
         self.rotation_estimator = _head(c.hidden, c.bottleneck, 6)
         self.translation_estimator = _head(c.hidden, c.bottleneck, 3)
         self.size_estimator = _head(c.hidden, c.bottleneck, 3)
@@ -315,6 +350,12 @@ class PoseSizeEstimator(nn.Module):
         )
         feat = self.pose_mlp1(feat)
         feat = torch.cat((feat, feat.mean(dim=2, keepdim=True).expand_as(feat)), dim=1)
-        pooled = self.pose_mlp2(feat).squeeze(2)
-        rotation = ortho6d_to_matrix(self.rotation_estimator(pooled))
+        pooled = self.pooled_norm(self.pose_mlp2(feat).squeeze(2))
+        d6 = self.rotation_estimator(pooled)
+        if self.config.rotation == "regress":
+            rotation = ortho6d_to_matrix(d6)
+        else:
+            with torch.no_grad():
+                start = kabsch_rotation(kpt_nocs.detach(), kpt_xyz.detach())
+            rotation = start @ ortho6d_to_matrix(d6 + _IDENTITY_6D.to(d6))
         return rotation, self.translation_estimator(pooled), self.size_estimator(pooled)

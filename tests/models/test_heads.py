@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 import torch.nn.functional as F
 
+from gce.geometry.rotations import random_rotations
 from gce.models.heads import (
     NOCSPredictor,
     PoseSizeEstimator,
@@ -114,3 +117,55 @@ def test_pose_head_is_permutation_invariant_over_keypoints() -> None:
         head(kpt, nocs, feats), head(kpt[:, perm], nocs[:, perm], feats[:, perm]), strict=True
     ):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_batch_norm_head_passes_small_sample_differences_at_unit_scale() -> None:
+    # Inputs that differ between samples by 1 % of their size (the collapse of
+    # docs/ablation.md#why-the-yaw-comes-late): the normalised head's pooled features still
+    # vary across the batch with unit std per channel, the AG-Pose head's barely at all.
+    torch.manual_seed(6)
+    common = torch.randn(1, 6, 3 + 3 + 16)
+    inputs = common + 0.01 * torch.randn(8, 6, 3 + 3 + 16)
+    kpt, nocs, feats = inputs.split((3, 3, 16), dim=2)
+    spreads = {}
+    for norm in ("none", "batch"):
+        head = PoseSizeEstimator(dataclasses.replace(POSE_TINY, norm=norm)).train()
+        pooled: list[torch.Tensor] = []
+        head.pooled_norm.register_forward_hook(lambda _m, _i, out, seen=pooled: seen.append(out))
+        rot, _, _ = head(kpt, nocs, feats)
+        torch.testing.assert_close(torch.linalg.det(rot), torch.ones(8), atol=1e-5, rtol=0)
+        spreads[norm] = pooled[0].std(dim=0, unbiased=False)
+    # BatchNorm's eps takes a little off variances this small; every channel stays near 1.
+    assert bool(((spreads["batch"] > 0.9) & (spreads["batch"] < 1.01)).all())
+    assert spreads["none"].max() < 0.05
+
+
+def test_pose_head_norm_none_keeps_agpose_parameter_names() -> None:
+    names = set(PoseSizeEstimator(POSE_TINY).state_dict())
+    assert "pose_mlp2.2.weight" in names and not any("running_mean" in n for n in names)
+    with pytest.raises(ValueError, match="norm must be"):
+        PoseSizeEstimator(dataclasses.replace(POSE_TINY, norm="layer"))  # type: ignore[arg-type]
+
+
+def test_procrustes_residual_starts_from_the_nocs_to_keypoint_rotation() -> None:
+    # A zero correction returns the closed-form rotation of the NOCS onto the keypoints, so
+    # correct keypoint NOCS give the pose's rotation before the head has learned anything.
+    g = torch.Generator().manual_seed(7)
+    rotation = random_rotations(3, generator=g)
+    nocs = torch.rand(3, 6, 3, generator=g) - 0.5
+    kpt = 0.2 * nocs @ rotation.transpose(1, 2)
+    feats = torch.randn(3, 6, 16, generator=g)
+    config = dataclasses.replace(POSE_TINY, rotation="procrustes_residual")
+    head = PoseSizeEstimator(config).eval()
+    last = head.rotation_estimator[-1]
+    assert isinstance(last, torch.nn.Linear)
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    predicted, _, _ = head(kpt, nocs, feats)
+    torch.testing.assert_close(predicted, rotation, atol=1e-5, rtol=0)
+    with torch.no_grad():
+        last.bias.copy_(
+            torch.tensor([0.0, 0.0, 0.0, -1.0, 0.0, 0.0])
+        )  # y_raw (0,1,0) -> (-1,1,0)/√2
+    turned, _, _ = head(kpt, nocs, feats)
+    assert (turned - rotation).abs().max() > 0.1
