@@ -98,7 +98,13 @@ pose:
     pose_hidden: 256
     pose_bottleneck: 128
     activation_checkpointing: false # the demo fits in memory: keep the faster step
-  epochs: 200                      # paper: 150. 1,600 steps: the yaw of asymmetric classes is
-                                   # learned only after ~1,000 (docs/ablation.md)
+    pose_rotation: procrustes_residual  # DEMO OPTION (paper/AG-Pose: regress): the head corrects
+                                   # the Kabsch rotation of the keypoint NOCS; without it the head
+                                   # collapses to one rotation per category at this budget
+                                   # (docs/ablation.md#two-head-options-against-the-collapse)
+  loss:
+    weights: {nocs: 2.0}           # paper: 0.3 (chosen on validation with the option above)
+  epochs: 200                      # paper: 150. 1,600 steps: with 85 epochs at batch 8 (1,360
+                                   # steps, 18 min) the yaw is not learned (same page)
   val_every_n_epochs: 25           # validation is a quarter of an epoch's cost here
   checkpoint_every_n_epochs: null  # last.ckpt only
