@@ -3,7 +3,8 @@
 # SynthCat is SYNTHETIC (procedural meshes, ray-cast RGB-D in the HouseCat6D layout) and the
 # image encoder is NOT PRETRAINED (the SynthCat part oracle stands in for DINOv2's part
 # semantics): the numbers check the pipeline end to end, they are not comparable with the
-# paper's. Same stages and losses as recipes/housecat.yaml, at demo sizes.
+# paper's. Same stages and losses as recipes/housecat.yaml, at demo sizes, except two marked
+# DEMO OPTION below (the pose head's rotation and the NOCS loss weight).
 extends: [housecat.yaml, trainer/cpu.yaml]   # paper recipe, CPU trainer preset (later wins)
 description: GCE-Pose on SynthCat (synthetic data, non-pretrained encoder), CPU demo
 stages: [shape_stage1, prototypes, shape_stage2, pose]
