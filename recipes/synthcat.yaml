@@ -3,8 +3,8 @@
 # SynthCat is SYNTHETIC (procedural meshes, ray-cast RGB-D in the HouseCat6D layout) and the
 # image encoder is NOT PRETRAINED (the SynthCat part oracle stands in for DINOv2's part
 # semantics): the numbers check the pipeline end to end, they are not comparable with the
-# paper's. Same stages and losses as recipes/housecat.yaml, at demo sizes, except two marked
-# DEMO OPTION below (the pose head's rotation and the NOCS loss weight).
+# paper's. Same stages and losses as recipes/housecat.yaml, at demo sizes, except three marked
+# DEMO OPTION below (the pose head's rotation, the NOCS loss weight, the learning-rate schedule).
 extends: [housecat.yaml, trainer/cpu.yaml]   # paper recipe, CPU trainer preset (later wins)
 description: GCE-Pose on SynthCat (synthetic data, non-pretrained encoder), CPU demo
 stages: [shape_stage1, prototypes, shape_stage2, pose]
@@ -58,7 +58,8 @@ shape_stage2:
     sa_mlps: [[[16, 16, 32], [16, 16, 32]], [[32, 32, 64], [32, 32, 64]],
               [[64, 64, 128], [64, 64, 128]], [[64, 64, 128], [64, 64, 128]]]
     fp_mlps: [[64, 64], [128, 128], [128, 128], [256, 256]]
-  epochs: 60                       # paper: 30 (4 instances per category need more passes)
+  epochs: 20                       # paper: 30. Validation chamfer 2.81e-3 after 20 epochs, 2.79e-3
+                                   # after 60 (docs/ablation.md#a-schedule-that-fits-15-minutes)
   batch_size: 16
 
 pose:
@@ -105,7 +106,11 @@ pose:
                                    # (docs/ablation.md#two-head-options-against-the-collapse)
   loss:
     weights: {nocs: 2.0}           # paper: 0.3 (chosen on validation with the option above)
-  epochs: 200                      # paper: 150. 1,600 steps: with 85 epochs at batch 8 (1,360
-                                   # steps, 18 min) the yaw is not learned (same page)
-  val_every_n_epochs: 25           # validation is a quarter of an epoch's cost here
+  optimizer:
+    max_lr: 1.0e-3                 # DEMO OPTION (paper/AG-Pose: 5e-4, 3 cycles): one triangle,
+    cycles: 1                      # peak at step 320; learns the yaw in 640 steps, where the
+                                   # paper's schedule needs ~1,600 (chosen on validation,
+                                   # docs/ablation.md#a-schedule-that-fits-15-minutes)
+  epochs: 80                       # paper: 150. 640 steps at batch 16
+  val_every_n_epochs: 20           # validation is a quarter of an epoch's cost here
   checkpoint_every_n_epochs: null  # last.ckpt only
