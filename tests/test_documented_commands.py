@@ -84,6 +84,18 @@ PLAN: dict[str, tuple[str, str]] = {
     ),
     "gce fit recipes/agpose_housecat.yaml recipes/tiny_baseline.yaml": ("skip", _TINY_PRESET),
     # docs/ablation.md
+    "gce sweep recipes/synthcat.yaml data.root=data/synthcat-ablation "
+    "data.generate.test_scenes=40 trainer.threads=1 pose.prior.name=none '~pose.fusion' "
+    "'pose.fusion={name: none, feature_dim: 128}' --seeds 0,1,2 --jobs 2 --name table2-row0": (
+        "dry_run",
+        _LONG,
+    ),
+    "gce sweep recipes/synthcat.yaml data.root=data/synthcat-ablation "
+    "data.generate.test_scenes=40 trainer.threads=1 pose.prior.name=instance_geometry,"
+    "mean_shape_semantic,mean_shape_geo_semantic,instance_semantic --seeds 0,1,2 --jobs 2 "
+    "--name table2-rows1-4": ("dry_run", _LONG),
+    "gce compare runs/sweeps/table2-row0 runs/sweeps/table2-rows1-4 --ci --resamples 1000 "
+    "--out runs/ablation-table2 --force": ("skip", _COMPARE),
     "gce sweep recipes/synthcat.yaml pose.epochs=20 pose.val_every_n_epochs=5 "
     "pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,"
     "instance_semantic --seeds 0,1 --jobs 2 --name ablation-priors": ("dry_run", _LONG),

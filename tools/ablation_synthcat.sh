@@ -1,37 +1,39 @@
 #!/usr/bin/env bash
-# The SynthCat ablation of docs/ablation.md (paper Table 2 rows 0-4; DINOv2 key vs value tokens),
-# equal seed and budget per run: recipes/synthcat.yaml's pose stage, seeds 0 and 1.
+# The SynthCat ablation of docs/ablation.md (paper Table 2, rows 0-4): the demo recipe's data,
+# network, budget and hyper-parameters (fixed on the validation split with row 4 only), the test
+# split enlarged so that a row difference can be resolved, three seeds per row, and a paired,
+# scene-clustered bootstrap interval of every row against row 0.
 #
-#   bash tools/ablation_synthcat.sh            # runs every sweep (resumable), then the tables
-#   JOBS=2 bash tools/ablation_synthcat.sh     # two points at once, one torch thread each
+#   bash tools/ablation_synthcat.sh            # two points at once, one torch thread each
+#   JOBS=1 bash tools/ablation_synthcat.sh     # one point at a time, the recipe's two threads
 #
-# The shape stages are trained once per image encoder and shared by every point through the
-# content-addressed artifact store; rerunning skips finished points.
+# Resumable: the sweeps skip finished points, and the shape stages are trained once (the seeds
+# are the pose stage's) and shared by every point through the content-addressed artifact store.
+# Key vs value tokens are not run: with the part oracle both are random maps of one embedding,
+# so the comparison would test nothing (docs/ablation.md#protocol-of-the-table-2-ablation).
 set -euo pipefail
 GCE=${GCE:-.venv/bin/gce}
-JOBS=${JOBS:-1}
-SEEDS=${SEEDS:-0,1}
+JOBS=${JOBS:-2}
+SEEDS=${SEEDS:-0,1,2}
+TEST_SCENES=${TEST_SCENES:-40}
 RECIPE=recipes/synthcat.yaml
-# the ablation budget: 160 pose steps per run (the demo recipe itself trains 1,600)
-BUDGET=(pose.epochs=20 pose.val_every_n_epochs=5)
+DATA=(data.root=data/synthcat-ablation "data.generate.test_scenes=$TEST_SCENES")
 # points running side by side get one torch thread each (the CPU preset fixes 2 for one run)
-if [ "$JOBS" -gt 1 ]; then BUDGET+=(trainer.threads=1); fi
-OUT=${OUT:-runs/ablation}
-VIT=("~pose.image_encoder" "pose.image_encoder={name: vit_demo, image_size: 112}" "pose.prior.semantic_dim=96")
+THREADS=()
+if [ "$JOBS" -gt 1 ]; then THREADS=(trainer.threads=1); fi
+OUT=${OUT:-runs/ablation-table2}
+start=$(date +%s)
 
-# Table 2, rows 1-4 (synthcat_parts encoder, gce_key fusion)
-"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,instance_semantic \
-  --seeds "$SEEDS" --jobs "$JOBS" --name ablation-priors
-# Table 2, row 0: the AG-Pose baseline (no prior, no fusion)
-"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.prior.name=none "~pose.fusion" "pose.fusion={name: none, feature_dim: 128}" \
-  --seeds "$SEEDS" --jobs "$JOBS" --name ablation-row0
-# key vs value tokens of the prototype, synthcat_parts encoder (gce_key is row 4 above: reused)
-"$GCE" sweep "$RECIPE" "${BUDGET[@]}" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" --name ablation-tokens-parts
-# key vs value tokens of the prototype, vit_demo encoder (random frozen ViT, prototypes rebuilt)
-"$GCE" sweep "$RECIPE" "${BUDGET[@]}" "${VIT[@]}" pose.fusion.name=gce_key,gce_value --seeds "$SEEDS" --jobs "$JOBS" \
-  --name ablation-tokens-vit
+# row 0: the AG-Pose network (no prior, no fusion), same head, loss and schedule as rows 1-4
+"$GCE" sweep "$RECIPE" "${DATA[@]}" "${THREADS[@]}" pose.prior.name=none "~pose.fusion" \
+  "pose.fusion={name: none, feature_dim: 128}" --seeds "$SEEDS" --jobs "$JOBS" --name table2-row0
+# rows 1-4 (synthcat_parts encoder, gce_key fusion); row 4 is recipes/synthcat.yaml itself
+"$GCE" sweep "$RECIPE" "${DATA[@]}" "${THREADS[@]}" \
+  pose.prior.name=instance_geometry,mean_shape_semantic,mean_shape_geo_semantic,instance_semantic \
+  --seeds "$SEEDS" --jobs "$JOBS" --name table2-rows1-4
 
 mkdir -p "$OUT"
-"$GCE" compare runs/sweeps/ablation-row0 runs/sweeps/ablation-priors --out "$OUT/priors"
-"$GCE" compare runs/sweeps/ablation-tokens-parts --out "$OUT/tokens-parts"
-"$GCE" compare runs/sweeps/ablation-tokens-vit --out "$OUT/tokens-vit"
+# row 0 is the first row, so the baseline of --ci
+"$GCE" compare runs/sweeps/table2-row0 runs/sweeps/table2-rows1-4 --ci --resamples 1000 \
+  --out "$OUT" --force
+echo "ablation: $(( $(date +%s) - start )) s of wall time in this invocation" | tee -a "$OUT/wall.log"
