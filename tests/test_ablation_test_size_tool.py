@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 import warnings
@@ -12,17 +11,12 @@ import numpy as np
 import pytest
 
 from gce.metrics.results_io import EvaluationWarning, write_results
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "ablation_test_size.py"
+from helpers.tool_modules import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("ablation_test_size", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("ablation_test_size.py")
 
 
 def _results(scenes: int, noise: float, seed: int) -> list[tuple[str, dict]]:
@@ -56,6 +50,14 @@ def _results(scenes: int, noise: float, seed: int) -> list[tuple[str, dict]]:
     return out
 
 
+def _same_results_twice(tmp_path: Path, scenes: int) -> list[str]:
+    """Folders a and b holding one result set; returns their paths as arguments."""
+    results = _results(scenes, 0.02, seed=0)
+    for side in ("a", "b"):
+        write_results(tmp_path / side, results)
+    return [str(tmp_path / "a"), str(tmp_path / "b")]
+
+
 def _run(tool, argv: list[str], monkeypatch: pytest.MonkeyPatch) -> dict:
     out = Path(argv[argv.index("--out") + 1])
     monkeypatch.setattr(sys, "argv", ["ablation_test_size.py", *argv])
@@ -68,10 +70,7 @@ def _run(tool, argv: list[str], monkeypatch: pytest.MonkeyPatch) -> dict:
 def test_identical_networks_differ_by_zero_with_zero_width(
     tool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    results = _results(12, 0.02, seed=0)
-    write_results(tmp_path / "a", results)
-    write_results(tmp_path / "b", results)
-    argv = [str(tmp_path / "a"), str(tmp_path / "b"), "--scenes", "2,12", "--protocol", "nocs"]
+    argv = [*_same_results_twice(tmp_path, 12), "--scenes", "2,12", "--protocol", "nocs"]
     report = _run(
         tool, [*argv, "--resamples", "200", "--out", str(tmp_path / "r.json")], monkeypatch
     )
@@ -99,11 +98,6 @@ def test_the_half_width_narrows_with_more_scenes_taken_in_natural_order(
 def test_more_scenes_than_the_folders_hold_is_refused(
     tool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    results = _results(3, 0.02, seed=0)
-    write_results(tmp_path / "a", results)
-    write_results(tmp_path / "b", results)
-    monkeypatch.setattr(
-        sys, "argv", ["t", str(tmp_path / "a"), str(tmp_path / "b"), "--scenes", "5"]
-    )
+    monkeypatch.setattr(sys, "argv", ["t", *_same_results_twice(tmp_path, 3), "--scenes", "5"])
     with pytest.raises(SystemExit, match="2"):
         tool.main()
