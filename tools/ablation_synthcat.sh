@@ -9,7 +9,7 @@
 #
 # Resumable: the sweeps skip finished points, and the shape stages are trained once (the seeds
 # are the pose stage's) and shared by every point through the content-addressed artifact store.
-# Key vs value tokens are not run: with the part oracle both are random maps of one embedding,
+# Key vs value tokens are not run: with the part oracle both are orthogonal maps of one embedding,
 # so the comparison would test nothing (docs/ablation.md#protocol-of-the-table-2-ablation).
 set -euo pipefail
 GCE=${GCE:-.venv/bin/gce}
