@@ -547,7 +547,8 @@ class Pipeline:
             "plugins": self.plugins(name),
         }
         seed = stage.seed()
-        _set_threads(self.loaded.recipe.trainer.threads)
+        # not part of the hash, yet it changes float results: say what the stage ran with
+        record["torch_threads"] = _set_threads(self.loaded.recipe.trainer.threads)
         _seed_everything(seed)
         try:
             with self.store.write(name, digest, record) as tmp:
@@ -626,12 +627,13 @@ def _write_run_record(run_dir: Path, stage: str, digest: str, finished: bool) ->
     (run_dir / RUN_RECORD).write_text(json.dumps(record))
 
 
-def _set_threads(threads: int) -> None:
-    """Set the intra-op thread count of torch for the stage (0: leave its default)."""
-    if threads:
-        import torch
+def _set_threads(threads: int) -> int:
+    """Set torch's intra-op thread count for the stage (0: leave its default); return it."""
+    import torch
 
+    if threads:
         torch.set_num_threads(threads)
+    return torch.get_num_threads()
 
 
 def _seed_everything(seed: int) -> None:

@@ -101,7 +101,10 @@ def test_unknown_stage_name_in_only(setup) -> None:
 def test_recipe_thread_count_applies_to_every_trained_stage(
     setup, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """``trainer.threads`` fixes torch's intra-op threads while a stage runs; 0 leaves them."""
+    """``trainer.threads`` fixes torch's intra-op threads while a stage runs; 0 leaves them.
+
+    Each artifact records the count it was trained with (not hashed, but it changes floats).
+    """
     import torch
 
     from helpers import fake_stages
@@ -117,10 +120,12 @@ def test_recipe_thread_count_applies_to_every_trained_stage(
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        fit(setup[0], "trainer.threads=1")
+        first, _ = fit(setup[0], "trainer.threads=1")
         assert seen == [1, 1]
+        assert [r.artifact.record()["torch_threads"] for r in first] == [1, 1]
         torch.set_num_threads(2)
-        fit(setup[0], "trainer.threads=0", "pose.seed=6")  # pose reruns, threads untouched
+        again, _ = fit(setup[0], "trainer.threads=0", "pose.seed=6")  # pose reruns, threads kept
         assert seen[2:] == [2]
+        assert again[-1].artifact.record()["torch_threads"] == 2
     finally:
         torch.set_num_threads(before)
