@@ -156,8 +156,10 @@ class NOCSPredictor(nn.Module):
         x = self.atten_mlp[:4](x.transpose(1, 2))  # (B, hidden, M)
         last = cast(nn.Conv1d, self.atten_mlp[4])
         rows = 3 * c.bins
-        weight = last.weight.view(c.num_categories, rows, -1)[category]  # (B, 3*bins, hidden)
-        bias = cast(Tensor, last.bias).view(c.num_categories, rows)[category]
+        # index_select, not ``[category]``: its CPU backward accumulates repeated categories
+        # in a fixed order, advanced indexing's in a thread-dependent one
+        weight = last.weight.view(c.num_categories, rows, -1).index_select(0, category)
+        bias = cast(Tensor, last.bias).view(c.num_categories, rows).index_select(0, category)
         logits = torch.baddbmm(bias.unsqueeze(2), weight, x)  # (B, 3*bins, M)
         return logits.view(x.shape[0], 3, c.bins, -1).permute(0, 3, 1, 2)
 

@@ -220,8 +220,12 @@ class DeepLinearShapeModel(nn.Module):
             category
         ].unsqueeze(1)
         codes = codes * active.to(codes.dtype)
-        basis = self.basis()[category]  # (B, D, I, 3)
-        points = self.prototypes[category] + torch.einsum("bd,bdic->bic", codes, basis)
+        # index_select, not ``basis[category]``: on CPU the backward of advanced indexing
+        # (index_put_ with accumulate) sums a category's repeated rows in a thread-dependent
+        # order, so two runs at two threads drift apart; index_select's backward does not.
+        basis = self.basis().index_select(0, category)  # (B, D, I, 3)
+        prototypes = self.prototypes.index_select(0, category)
+        points = prototypes + torch.einsum("bd,bdic->bic", codes, basis)
         if scale is not None:
             ones = torch.ones_like(scale)
             scale = torch.where(self.scale_active[category].unsqueeze(1), scale, ones)
@@ -268,7 +272,8 @@ class InstanceCodes(nn.Module):
 
     def forward(self, index: Tensor) -> tuple[Tensor, Tensor]:
         """``(a (B, D), raw scale (B, 3))`` of the instances ``index (B,)``."""
-        return self.codes[index], self.raw_scale[index]
+        # index_select for a repeatable backward (see DeepLinearShapeModel.forward)
+        return self.codes.index_select(0, index), self.raw_scale.index_select(0, index)
 
 
 def normalise_basis(basis: Tensor, codes: Tensor, eps: float = 1e-12) -> tuple[Tensor, Tensor]:

@@ -65,7 +65,10 @@ class CategoryLinear(nn.Module):
 
     def forward(self, x: Tensor, category: Tensor) -> Tensor:
         """``(B, in)``, ``(B,)`` → ``(B, out)``."""
-        return torch.einsum("bi,boi->bo", x, self.weight[category]) + self.bias[category]
+        # index_select for a backward that repeats at any thread count (advanced indexing's
+        # CPU backward sums repeated categories in a thread-dependent order)
+        weight = self.weight.index_select(0, category)
+        return torch.einsum("bi,boi->bo", x, weight) + self.bias.index_select(0, category)
 
 
 class _CategoryMLP(nn.Module):

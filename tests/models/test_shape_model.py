@@ -144,3 +144,37 @@ def test_scale_parametrisation_positive_and_invertible(parametrisation):
     assert torch.all(scale > 0)
     assert scale_from_raw(torch.zeros(1), parametrisation).item() == pytest.approx(1.0)
     assert torch.allclose(raw_from_scale(scale, parametrisation), raw, atol=1e-4)
+
+
+def test_gradient_repeats_at_two_threads_with_repeated_categories():
+    """A batch with many views of few categories gives the same gradient every time.
+
+    Advanced indexing's CPU backward summed a category's repeated rows in a thread-dependent
+    order, so two runs of the same stage drifted apart at two threads.
+    """
+    num_categories, num_points, num_basis, batch = 10, 2048, 8, 40
+    torch.manual_seed(0)
+    model = DeepLinearShapeModel(num_categories, num_points, num_basis)
+    with torch.no_grad():
+        model.prototypes.copy_(torch.randn(num_categories, num_points, 3))
+        assert model.basis_vectors is not None
+        model.basis_vectors.copy_(torch.randn(num_categories, num_basis, num_points, 3))
+    for category in range(num_categories):
+        model.set_phase(category, scale=True, num_active_basis=num_basis)
+    category = torch.randint(0, num_categories, (batch,))
+    codes, scale = torch.randn(batch, num_basis), torch.rand(batch, 3) + 0.5
+    upstream = torch.randn(batch, num_points, 3)
+
+    def gradients() -> list[torch.Tensor]:
+        model.zero_grad()
+        model(category, codes, scale).backward(upstream)
+        return [p.grad.clone() for p in (model.prototypes, model.basis_vectors)]
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        first = gradients()
+        for _ in range(20):
+            assert all(torch.equal(a, b) for a, b in zip(gradients(), first, strict=True))
+    finally:
+        torch.set_num_threads(before)

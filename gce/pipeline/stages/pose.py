@@ -86,6 +86,9 @@ class PoseStage(Stage):
     """Train and test the pose network."""
 
     name = "pose"
+    # 2: the keypoint NOCS head gathers per-category weights with index_select (a backward
+    # that repeats at two threads)
+    code_version = 2
     requires = ("data", "pose")
 
     @property

@@ -31,6 +31,8 @@ class ShapeStage1Stage(Stage):
 
     name = "shape_stage1"
     requires = ("data",)
+    # 2: the shape model gathers rows with index_select (a repeatable backward at 2 threads)
+    code_version = 2
 
     @property
     def section(self) -> ShapeStage1Config:

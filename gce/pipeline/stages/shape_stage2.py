@@ -79,6 +79,9 @@ class ShapeStage2Stage(Stage):
     """Train the stage-2 regressor, write its artifact and the partial-input report."""
 
     name = "shape_stage2"
+    # 2: the regressor gathers per-category weights with index_select (a backward
+    # that repeats at two threads)
+    code_version = 2
     consumes = ("shape_stage1",)
     requires = ("data",)
 
