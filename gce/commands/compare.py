@@ -6,7 +6,8 @@ only the run and artifact files, so the result does not depend on the wandb mode
 
 ``--ci`` adds, for every row against the baseline row (``--baseline``, default the first), a
 paired scene-clustered bootstrap interval of the mAP difference, overall and per visibility
-bin (:mod:`gce.experiments.bootstrap`; ``compare_ci.md`` / ``compare_ci.json`` with ``--out``).
+bin, with the paired seeds' t interval beside it (:mod:`gce.experiments.bootstrap`;
+``compare_ci.md`` / ``compare_ci.json`` with ``--out``).
 """
 
 from __future__ import annotations

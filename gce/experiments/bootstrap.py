@@ -19,6 +19,11 @@ in seed. For two rows A and B the bootstrap
 5. reports the full-data difference and the percentile interval of the sampled differences,
    overall and per visibility bin.
 
+The bootstrap holds each row's networks fixed: it says how much the difference depends on the
+test scenes drawn, not on training. Beside it every interval carries the paired seed
+differences themselves (full data) and the half-width of their Student t interval at the same
+level, ``t(n-1) * sd / sqrt(n)``, which is what training randomness adds (NaN for one seed).
+
 The mean over classes of a resample is over the classes that have GT in it (as the
 visibility breakdown's); on the full data it equals the protocol's mean whenever every class has
 GT. The weighted AP uses float64 recall, so it may differ from the protocol's float32-recall AP
@@ -300,6 +305,9 @@ class Interval:
         high: Upper percentile bound.
         a: Full-data value of A (mean over paired seeds).
         b: Full-data value of B.
+        seed_differences: Full-data A − B of each paired seed, in the result's seed order.
+        seed_half_width: Half-width of the paired t interval of ``seed_differences`` at the
+            result's level (NaN with fewer than two finite differences).
     """
 
     estimate: float
@@ -307,6 +315,8 @@ class Interval:
     high: float
     a: float
     b: float
+    seed_differences: tuple[float, ...] = ()
+    seed_half_width: float = math.nan
 
 
 @dataclasses.dataclass
@@ -355,10 +365,27 @@ class BootstrapResult:
                     "bin": k[0],
                     "metric": k[1],
                     **{f: number(getattr(v, f)) for f in ("estimate", "low", "high", "a", "b")},
+                    "seed_differences": [number(d) for d in v.seed_differences],
+                    "seed_half_width": number(v.seed_half_width),
                 }
                 for k, v in self.intervals.items()
             ],
         }
+
+
+def seed_half_width(differences: Sequence[float], level: float = 0.95) -> float:
+    """Half-width of the Student t interval of the mean of paired seed differences.
+
+    ``t_{(1 + level) / 2}(n - 1) * sd / sqrt(n)`` over the finite differences, sample std
+    (n − 1); NaN with fewer than two.
+    """
+    from scipy.stats import t as student_t
+
+    finite = np.asarray([d for d in differences if not math.isnan(d)], dtype=float)
+    if finite.size < 2:
+        return math.nan
+    quantile = float(student_t.ppf((1.0 + level) / 2.0, finite.size - 1))
+    return quantile * float(finite.std(ddof=1)) / math.sqrt(finite.size)
 
 
 def bootstrap_difference(
@@ -440,7 +467,16 @@ def bootstrap_difference(
         )
         a = float(np.mean([point[i][k][0] for i in range(n)]))
         b = float(np.mean([point[n + i][k][0] for i in range(n)]))
-        intervals[k] = Interval(estimate=a - b, low=low, high=high, a=a, b=b)
+        per_seed = tuple(float(point[i][k][0] - point[n + i][k][0]) for i in range(n))
+        intervals[k] = Interval(
+            estimate=a - b,
+            low=low,
+            high=high,
+            a=a,
+            b=b,
+            seed_differences=per_seed,
+            seed_half_width=seed_half_width(per_seed, level),
+        )
     return BootstrapResult(
         a=labels[0],
         b=labels[1],
@@ -531,16 +567,29 @@ def bootstrap_comparison(
 def _cell(interval: Interval) -> str:
     if math.isnan(interval.estimate):
         return "nan"
-    return f"{interval.estimate:+.1f} [{interval.low:+.1f}, {interval.high:+.1f}]"
+    text = f"{interval.estimate:+.1f} [{interval.low:+.1f}, {interval.high:+.1f}]"
+    if not math.isnan(interval.seed_half_width):
+        text += f" ±{interval.seed_half_width:.1f}"
+    return text
+
+
+def _seed_list(result: BootstrapResult) -> str:
+    return ",".join("?" if s is None else str(s) for s in result.seeds)
 
 
 def ci_header(result: BootstrapResult) -> str:
     """One line: what the cells hold."""
-    seeds = ",".join("?" if s is None else str(s) for s in result.seeds)
+    seeds = _seed_list(result)
     return (
         f"{result.a} − {result.b}: mean AP difference in points over paired seeds {seeds}, "
         f"[{100 * result.level:g} % percentile interval, {result.resamples} scene-clustered "
         f"bootstrap resamples of {result.scenes} scenes / {result.images} images]"
+        + (
+            f"; ±: half-width of the {100 * result.level:g} % paired t interval of the "
+            f"{len(result.seeds)} seed differences"
+            if len(result.seeds) > 1
+            else ""
+        )
     )
 
 
@@ -558,6 +607,13 @@ def ci_markdown(results: Sequence[BootstrapResult], metrics: Sequence[str]) -> s
         for label in _bins(result, metrics):
             cells = " | ".join(_cell(result.intervals[(label, m)]) for m in metrics)
             lines.append(f"| {label} | {cells} |")
+        if len(result.seeds) > 1:
+            per_seed = "; ".join(
+                f"{m} "
+                + " / ".join(f"{d:+.1f}" for d in result.intervals[(OVERALL, m)].seed_differences)
+                for m in metrics
+            )
+            lines += ["", f"Seed differences ({_seed_list(result)}), all objects: {per_seed}."]
         if result.absent:
             lines += ["", f"No per-visibility intervals: {result.absent}"]
         lines.append("")
@@ -596,4 +652,5 @@ __all__ = [
     "parse_metric",
     "rich_ci_tables",
     "scene_clusters",
+    "seed_half_width",
 ]

@@ -17,6 +17,7 @@ from gce.experiments.bootstrap import (
     match_table,
     parse_metric,
     scene_clusters,
+    seed_half_width,
 )
 from gce.metrics.evaluate import evaluate_path
 from gce.metrics.results_io import EvaluationWarning, write_results
@@ -249,7 +250,13 @@ def test_gce_compare_ci(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     overall = [i for i in document[0]["intervals"] if i["bin"] == "all"]
     assert [i["metric"] for i in overall] == ["IoU50", "10deg5cm"]
     assert overall[1]["estimate"] < 0  # the noisier row is worse at 10deg5cm
-    assert "| visible |" in (out / "compare_ci.md").read_text()
+    for interval in overall:  # training randomness beside the bootstrap: the seeds' own spread
+        differences = interval["seed_differences"]
+        assert len(differences) == 2
+        assert np.mean(differences) == pytest.approx(interval["estimate"])
+        assert interval["seed_half_width"] == pytest.approx(seed_half_width(differences))
+    markdown = (out / "compare_ci.md").read_text()
+    assert "| visible |" in markdown and "Seed differences (0,1), all objects: IoU50 " in markdown
     assert cli.main([*argv, "--baseline", "pose.fusion=nope"]) == 2
     for seed in (0, 1):  # an artifact without result files cannot be resampled
         for file in (store / "pose" / f"v{seed}" / "results").rglob("*.pkl"):
@@ -257,3 +264,14 @@ def test_gce_compare_ci(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
         (store / "pose" / f"v{seed}" / "results").rename(store / "pose" / f"v{seed}" / "gone")
     assert cli.main(argv) == 2
     assert "no results/ folder" in capsys.readouterr().err
+
+
+def test_seed_half_width_is_the_paired_t_interval() -> None:
+    """Three seed differences: t(2) at 97.5 % is 4.303, so ±4.303 · sd / √3."""
+    differences = [-4.5, -2.9, -3.4]
+    expected = 4.302653 * np.std(differences, ddof=1) / np.sqrt(3)
+    assert seed_half_width(differences) == pytest.approx(expected, rel=1e-6)
+    assert seed_half_width(differences) == pytest.approx(2.03, abs=0.01)
+    assert seed_half_width(differences, level=0.9) < seed_half_width(differences)
+    assert seed_half_width([*differences, float("nan")]) == pytest.approx(expected, rel=1e-6)
+    assert np.isnan(seed_half_width([1.0])) and np.isnan(seed_half_width([]))
