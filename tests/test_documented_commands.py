@@ -183,6 +183,13 @@ PLAN: dict[str, tuple[str, str]] = {
         "elsewhere",
         "tests/experiments/test_bootstrap.py",
     ),
+    "gce data synth --recipe recipes/synthcat.yaml data.root=data/synthcat-ablation "
+    "data.generate.test_scenes=40": (
+        "skip",
+        "generates the ablation's SynthCat (minutes); "
+        "tests/data/test_synthcat.py::test_gce_data_synth_recipe_writes_what_fit_would_generate "
+        "runs --recipe at tiny size",
+    ),
     "gce data synth --out data/synthcat-hard --difficulty hard": (
         "skip",
         "generates a demo-size SynthCat (minutes); tests/data/test_synthcat_difficulty.py "

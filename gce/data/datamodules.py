@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Sized
-from typing import Any, ClassVar, Literal, cast
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, cast
 
 import lightning.pytorch as pl
 from torch.utils.data import DataLoader, Dataset
@@ -46,6 +46,9 @@ from gce.data.datasets import (
 )
 from gce.data.reader import DatasetReader
 from gce.errors import DataError
+
+if TYPE_CHECKING:
+    from gce.data.synthcat.writer import GenerationSummary
 
 __all__ = [
     "DataConfig",
@@ -378,12 +381,25 @@ class SynthCatDataModule(PoseDataModule):
     @classmethod
     def prepare(cls, config: SynthCatConfig, log: Any = print) -> None:
         """Generate SynthCat into ``config.root`` when the recipe asks for it."""
+        summary = cls.generate(config)
+        if summary is not None:
+            log(f"SynthCat (synthetic data) at {summary.root}: {summary.frames} frames")
+
+    @classmethod
+    def generate(
+        cls, config: SynthCatConfig, *, force: bool = False, progress: bool = True
+    ) -> GenerationSummary | None:
+        """Generate ``config.generate`` into ``config.root`` (``gce data synth --recipe`` too).
+
+        Returns:
+            The generator's summary, or None when the recipe has no ``generate`` section.
+        """
         options = config.generate
         if options is None:
-            return
+            return None
         from gce.data.synthcat import generate
 
-        summary = generate(
+        return generate(
             config.root,
             scenes=options.scenes,
             frames_per_scene=options.frames_per_scene,
@@ -398,9 +414,9 @@ class SynthCatDataModule(PoseDataModule):
             seed=options.seed,
             workers=options.workers,
             difficulty=options.difficulty,
-            progress=True,
+            force=force,
+            progress=progress,
         )
-        log(f"SynthCat (synthetic data) at {summary.root}: {summary.frames} frames")
 
 
 class NOCSDataModule(PoseDataModule):

@@ -386,3 +386,60 @@ def test_validation_only_instances_stay_out_of_train_and_test(tmp_path) -> None:
         for label in (reader.load_labels(record).gt or [])
     }
     assert seen_in_val and seen_in_val <= val
+
+
+def _tiny_recipe_overrides(root: Path) -> list[str]:
+    return [
+        f"data.root={root}",
+        "data.generate.scenes=1",
+        "data.generate.frames_per_scene=1",
+        "data.generate.instances_per_category=1",
+        "data.generate.val_scenes=0",
+        "data.generate.val_heldout_per_category=0",
+        "data.generate.test_scenes=1",
+        "data.generate.width=96",
+        "data.generate.height=64",
+        "data.generate.categories=[glass,can]",
+    ]
+
+
+def test_gce_data_synth_recipe_writes_what_fit_would_generate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gce.cli import main
+    from gce.config.recipe import load_recipe
+    from gce.data.datamodules import SynthCatDataModule
+
+    root = tmp_path / "synth"
+    overrides = _tiny_recipe_overrides(root)
+    recipe = str(Path(__file__).resolve().parents[2] / "recipes" / "synthcat.yaml")
+    argv = ["data", "synth", "--recipe", recipe, *overrides, "--no-progress"]
+    assert main(argv) == 0
+    assert "frames/s" in capsys.readouterr().out
+    assert cv2.imread(str(root / "test_scene1" / "rgb" / "000000.png")).shape == (64, 96, 3)
+    # the fit path (the recipe's own generate step) finds the identical dataset complete
+    config = load_recipe(recipe, overrides).recipe.data.config
+    summary = SynthCatDataModule.generate(config, progress=False)
+    assert summary is not None and summary.skipped
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        # an option given at its default value still conflicts with the recipe's
+        (["--recipe", "recipes/synthcat.yaml", "--scenes", "4"], "--scenes with --recipe"),
+        (["--recipe", "recipes/synthcat.yaml", "--out", "x"], "--out with --recipe"),
+        (["--recipe", "recipes/housecat.yaml"], "no `generate` section"),
+        (["--out", "x", "data.generate.scenes=2"], "need --recipe"),
+        ([], "needs --out"),
+    ],
+)
+def test_gce_data_synth_recipe_refuses_conflicting_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, argv: list[str], message: str
+) -> None:
+    repo = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(tmp_path)
+    argv = [str(repo / a) if a.startswith("recipes/") else a for a in argv]
+    with pytest.raises(UserError, match=message):
+        command.run(_parser().parse_args(argv))
+    assert not (tmp_path / "x").exists() and not (tmp_path / "data").exists()
