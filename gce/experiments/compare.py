@@ -62,6 +62,9 @@ class RunMetrics:
         metrics: ``{metric: {"mean": pct, "per_class": {class: pct}}}`` (NaN where null).
         plugins: ``group/name distribution version`` of every component the run used (from
             its ``artifact.json``; empty for artifacts written before plugins were recorded).
+        torch_threads: The torch intra-op thread count the run trained with (None for
+            artifacts written before it was recorded). Not part of the hash, but float
+            results depend on it.
     """
 
     path: Path
@@ -75,6 +78,7 @@ class RunMetrics:
     classes: tuple[str, ...]
     metrics: dict[str, dict[str, Any]]
     plugins: tuple[str, ...] = ()
+    torch_threads: int | None = None
 
     def group_key(self) -> tuple[str, tuple[tuple[str, str], ...]]:
         """Recipe, non-seed overrides and plugin versions: equal keys differ only in seed.
@@ -139,6 +143,7 @@ def read_run(
         seed = next((parsed[k] for k in reversed(keys) if k in parsed), None)
         if seed is None:
             seed = (record.get("config") or {}).get("seed")
+        threads = record.get("torch_threads")
         return RunMetrics(
             path=path,
             hash=str(record["hash"]),
@@ -151,6 +156,7 @@ def read_run(
             classes=tuple(table["classes"]),
             metrics=dict(table["metrics"]),
             plugins=_plugins(record.get("plugins") or []),
+            torch_threads=None if threads is None else int(threads),
         )
     except (KeyError, TypeError, ValueError) as error:
         raise UserError(
@@ -286,6 +292,7 @@ class Comparison:
         classes: Categories.
         metrics: Metric columns.
         groups: One per distinct non-seed configuration, in first-seen order.
+        notes: Caveats printed under the table (runs trained at different thread counts).
     """
 
     protocol: str
@@ -293,6 +300,7 @@ class Comparison:
     classes: tuple[str, ...]
     metrics: tuple[str, ...]
     groups: tuple[GroupStats, ...]
+    notes: tuple[str, ...] = ()
 
     @property
     def rows(self) -> tuple[str, ...]:
@@ -382,7 +390,22 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
             for metric in chosen
         }
         groups.append(GroupStats(labels[key], tuple(members), stats))
-    return Comparison(first.protocol, first.iou, first.classes, tuple(chosen), tuple(groups))
+    notes = tuple(n for n in (thread_note(runs),) if n)
+    return Comparison(first.protocol, first.iou, first.classes, tuple(chosen), tuple(groups), notes)
+
+
+def thread_note(runs: Sequence[RunMetrics]) -> str | None:
+    """A caveat when the runs were trained at more than one torch thread count, else None."""
+    counts = sorted({r.torch_threads for r in runs if r.torch_threads is not None})
+    if len(counts) < 2:
+        return None
+    per_count = ", ".join(f"{sum(r.torch_threads == c for r in runs)} at {c}" for c in counts)
+    return (
+        f"The runs were trained at different torch thread counts ({per_count}; "
+        "`torch_threads` in compare_runs.csv): float sums run in another order at another "
+        "count, so a run repeats only at its own count and two counts are two draws of "
+        "training noise, like two seeds."
+    )
 
 
 # ----------------------------------------------------------------------------- output
@@ -428,7 +451,7 @@ def to_markdown(comparison: Comparison) -> str:
             cells = " | ".join(_cell(*group.stats[(row, m)]) for m in names)
             shown = f"**{row}**" if row == MEAN else row
             lines.append(f"| {group.label} | {shown} | {cells} |")
-    lines += ["", ABSENT_NOTE]
+    lines += ["", ABSENT_NOTE, *(f"\n{note}" for note in comparison.notes)]
     return "\n".join(lines) + "\n"
 
 
@@ -463,14 +486,17 @@ def runs_csv(comparison: Comparison) -> str:
     """CSV of the individual runs behind the table (one row per run and category)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["run", "seed", "artifact", "plugins", "category", *comparison.metrics])
+    writer.writerow(
+        ["run", "seed", "artifact", "plugins", "torch_threads", "category", *comparison.metrics]
+    )
     for group in comparison.groups:
         for run in group.runs:
             plugins = "; ".join(run.plugins)
+            seed = "" if run.seed is None else run.seed
+            threads = "" if run.torch_threads is None else run.torch_threads
             for row in comparison.rows:
                 values = [_number(run.value(m, row)) for m in comparison.metrics]
-                seed = "" if run.seed is None else run.seed
-                writer.writerow([group.label, seed, str(run.path), plugins, row, *values])
+                writer.writerow([group.label, seed, str(run.path), plugins, threads, row, *values])
     return buffer.getvalue()
 
 
@@ -486,8 +512,9 @@ def rich_tables(comparison: Comparison) -> list[Any]:
     for group in comparison.groups:
         cells = [_cell(*group.stats[(MEAN, m)]) for m in comparison.metrics]
         overview.add_row(group.label, str(len(group.runs)), _seeds(group), *cells)
+    caption = "\n".join((ABSENT_NOTE, *comparison.notes))
     detail = Table(
-        title="per category", title_justify="left", caption=ABSENT_NOTE, caption_justify="left"
+        title="per category", title_justify="left", caption=caption, caption_justify="left"
     )
     detail.add_column("run")
     detail.add_column("category")

@@ -31,6 +31,7 @@ def write_run(
     iou: str = "legacy",
     stage: str = "pose",
     plugins: list[dict] | None = None,
+    torch_threads: int | None = None,
 ) -> Path:
     """An artifact dir as the pose stage writes it; every AP is ``value`` (class c: + c)."""
     classes = len(PROTOCOL.classes)
@@ -61,6 +62,7 @@ def write_run(
         "config": {"seed": seed},
         "test": {},
         **({"plugins": plugins} if plugins is not None else {}),
+        **({"torch_threads": torch_threads} if torch_threads is not None else {}),
     }
     (path / "artifact.json").write_text(json.dumps(record))
     return path
@@ -256,3 +258,23 @@ def test_every_table_says_how_absent_classes_enter_its_means(store: Path, tmp_pa
     for table in rich_tables(result):
         console.print(table)
     assert "left out of that cell's mean over seeds" in console.export_text()
+
+
+def test_runs_trained_at_different_thread_counts_are_flagged(tmp_path: Path) -> None:
+    """Float results depend on the thread count, so the table says when its runs mix them."""
+    from gce.experiments.compare import to_markdown, write_comparison
+
+    root = tmp_path / "artifacts"
+    write_run(root, "a0", ["seed=0"], 10, torch_threads=1)
+    write_run(root, "a1", ["seed=1"], 20, seed=1, torch_threads=1)
+    assert compare(find_runs([root])).notes == ()  # one count: nothing to say
+    write_run(root, "old", ["seed=2"], 30, seed=2)  # written before the count was recorded
+    assert compare(find_runs([root])).notes == ()
+    write_run(root, "a3", ["seed=3"], 40, seed=3, torch_threads=2)
+    result = compare(find_runs([root]))
+    assert len(result.notes) == 1 and "(2 at 1, 1 at 2;" in result.notes[0]
+    assert result.notes[0] in to_markdown(result)
+    write_comparison(result, tmp_path / "table")
+    per_run = list(csv.DictReader((tmp_path / "table" / "compare_runs.csv").open()))
+    threads = {Path(r["artifact"]).name: r["torch_threads"] for r in per_run}
+    assert threads == {"a0": "1", "a1": "1", "old": "", "a3": "2"}
