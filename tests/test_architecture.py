@@ -109,10 +109,10 @@ def test_top_level_holds_only_entry_points_leaves_and_facades() -> None:
         "console.py",
         "devices.py",
         "errors.py",
-        "outputs.py",
         "registry.py",
         "safe_pickle.py",
         "testing.py",
+        "write_errors.py",
     ]
 
 

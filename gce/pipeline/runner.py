@@ -45,7 +45,6 @@ from typing import Any, ClassVar
 from gce.config.recipe import LoadedRecipe
 from gce.config.recipe_schema import STAGE_NAMES
 from gce.errors import RecipeError, UserError
-from gce.outputs import WRITE_ERRNOS, write_failure
 from gce.pipeline import naming
 from gce.pipeline.lock import artifact_lock, is_rank_zero
 from gce.pipeline.manifest import DamagedArtifactError
@@ -59,6 +58,7 @@ from gce.pipeline.store import (
     without_locations,
 )
 from gce.tasks.interrupt import Interrupted
+from gce.write_errors import WRITE_ERRNOS, write_failure
 
 STAGES: dict[str, str] = {
     "shape_stage1": "gce.pipeline.stages.shape_stage1:ShapeStage1Stage",
