@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from gce.errors import UserError
-from gce.experiments.compare import Comparison, GroupStats
+from gce.experiments.compare import Comparison, GroupStats, seed_list
 from gce.metrics import matching
 from gce.metrics.evaluate import pose_metric_name
 from gce.metrics.protocols import IOU_POSE_THRESHOLD, get_protocol
@@ -573,13 +573,9 @@ def _cell(interval: Interval) -> str:
     return text
 
 
-def _seed_list(result: BootstrapResult) -> str:
-    return ",".join("?" if s is None else str(s) for s in result.seeds)
-
-
 def ci_header(result: BootstrapResult) -> str:
     """One line: what the cells hold."""
-    seeds = _seed_list(result)
+    seeds = seed_list(result.seeds)
     return (
         f"{result.a} − {result.b}: mean AP difference in points over paired seeds {seeds}, "
         f"[{100 * result.level:g} % percentile interval, {result.resamples} scene-clustered "
@@ -613,7 +609,7 @@ def ci_markdown(results: Sequence[BootstrapResult], metrics: Sequence[str]) -> s
                 + " / ".join(f"{d:+.1f}" for d in result.intervals[(OVERALL, m)].seed_differences)
                 for m in metrics
             )
-            lines += ["", f"Seed differences ({_seed_list(result)}), all objects: {per_seed}."]
+            lines += ["", f"Seed differences ({seed_list(result.seeds)}), all objects: {per_seed}."]
         if result.absent:
             lines += ["", f"No per-visibility intervals: {result.absent}"]
         lines.append("")

@@ -390,8 +390,15 @@ def compare(runs: Sequence[RunMetrics], metrics: Sequence[str] | None = None) ->
             for metric in chosen
         }
         groups.append(GroupStats(labels[key], tuple(members), stats))
-    notes = tuple(n for n in (thread_note(runs),) if n)
-    return Comparison(first.protocol, first.iou, first.classes, tuple(chosen), tuple(groups), notes)
+    note = thread_note(runs)
+    return Comparison(
+        first.protocol,
+        first.iou,
+        first.classes,
+        tuple(chosen),
+        tuple(groups),
+        (note,) if note else (),
+    )
 
 
 def thread_note(runs: Sequence[RunMetrics]) -> str | None:
@@ -415,8 +422,9 @@ def _cell(mean: float, std: float) -> str:
     return f"{mean:.1f}" if math.isnan(std) else f"{mean:.1f} ± {std:.1f}"
 
 
-def _seeds(group: GroupStats) -> str:
-    return ",".join("?" if s is None else str(s) for s in group.seeds)
+def seed_list(seeds: Iterable[Any]) -> str:
+    """Seeds as ``0,1,2`` (``?`` for a run whose seed is unknown)."""
+    return ",".join("?" if s is None else str(s) for s in seeds)
 
 
 def header(comparison: Comparison) -> str:
@@ -443,7 +451,7 @@ def to_markdown(comparison: Comparison) -> str:
     lines.append("|---|---:|---|" + "---:|" * len(names))
     for group in comparison.groups:
         cells = " | ".join(_cell(*group.stats[(MEAN, m)]) for m in names)
-        lines.append(f"| {group.label} | {len(group.runs)} | {_seeds(group)} | {cells} |")
+        lines.append(f"| {group.label} | {len(group.runs)} | {seed_list(group.seeds)} | {cells} |")
     lines += ["", "Per category:", "", "| run | category | " + " | ".join(names) + " |"]
     lines.append("|---|---|" + "---:|" * len(names))
     for group in comparison.groups:
@@ -474,7 +482,7 @@ def to_csv(comparison: Comparison) -> str:
                     comparison.iou,
                     group.label,
                     len(group.runs),
-                    _seeds(group),
+                    seed_list(group.seeds),
                     row,
                     *values,
                 ]
@@ -511,7 +519,7 @@ def rich_tables(comparison: Comparison) -> list[Any]:
         overview.add_column(name, justify="right")
     for group in comparison.groups:
         cells = [_cell(*group.stats[(MEAN, m)]) for m in comparison.metrics]
-        overview.add_row(group.label, str(len(group.runs)), _seeds(group), *cells)
+        overview.add_row(group.label, str(len(group.runs)), seed_list(group.seeds), *cells)
     caption = "\n".join((ABSENT_NOTE, *comparison.notes))
     detail = Table(
         title="per category", title_justify="left", caption=caption, caption_justify="left"
